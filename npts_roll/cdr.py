@@ -18,9 +18,10 @@ equality with ``Typestore.deserialize_cdr`` (``test/test_cdr.py``).
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import TYPE_CHECKING, Final
+from typing import TYPE_CHECKING, Final, NamedTuple
 
 import numpy as np
 from numba import njit
@@ -561,6 +562,13 @@ def encode_imu_batch(batch: ImuBatch) -> list[bytes]:
     return _encode_grouped(n, batch.frame_id, build, arrays)
 
 
+def _accel_stamped_layout(frame: str) -> tuple[_Template, int, int]:
+    """AccelStamped: the template, the stamp offset and the offset of linear xyz + angular xyz."""
+    t = _Template()
+    stamp_at = t.header(frame)
+    return t, stamp_at, t.slot(8, 6)
+
+
 def encode_accel_stamped_batch(
     stamp_ns: np.ndarray,
     frame_id: str | Sequence[str],
@@ -573,14 +581,28 @@ def encode_accel_stamped_batch(
     arrays = [stamps, _f64(linear, n, 3, "linear"), _f64(angular, n, 3, "angular")]
 
     def build(frame: str, count: int, parts: list[np.ndarray]) -> list[bytes]:
-        t = _Template()
-        stamp_at = t.header(frame)
-        at = t.slot(8, 6)
+        t, stamp_at, at = _accel_stamped_layout(frame)
         return _fill(t, count, [(stamp_at, parts[0]), (at, parts[1]), (at + 24, parts[2])])
 
     if n == 0:
         return []
     return _encode_grouped(n, frame_id, build, arrays)
+
+
+def _joint_state_layout(frame: str, names: Sequence[str], *, with_effort: bool) -> tuple[_Template, int, list[int]]:
+    """JointState: the template, the stamp offset and the offsets of position, velocity (, effort)."""
+    t = _Template()
+    stamp_at = t.header(frame)
+    n_joints = len(names)
+    t.u32(n_joints)
+    for name in names:
+        t.string(name)
+    seq_at = [t.f64_sequence(n_joints), t.f64_sequence(n_joints)]
+    if with_effort:
+        seq_at.append(t.f64_sequence(n_joints))
+    else:
+        t.u32(0)
+    return t, stamp_at, seq_at
 
 
 def encode_joint_state_batch(
@@ -608,18 +630,8 @@ def encode_joint_state_batch(
         arrays.append(_f64(effort, n, n_joints, "effort"))
 
     def build(frame: str, count: int, parts: list[np.ndarray]) -> list[bytes]:
-        t = _Template()
-        stamp_at = t.header(frame)
-        t.u32(n_joints)
-        for name in names:
-            t.string(name)
-        fields = [(stamp_at, parts[0])]
-        fields.append((t.f64_sequence(n_joints), parts[1]))
-        fields.append((t.f64_sequence(n_joints), parts[2]))
-        if effort is not None:
-            fields.append((t.f64_sequence(n_joints), parts[3]))
-        else:
-            t.u32(0)
+        t, stamp_at, seq_at = _joint_state_layout(frame, names, with_effort=effort is not None)
+        fields = [(stamp_at, parts[0]), *zip(seq_at, parts[1:], strict=True)]
         return _fill(t, count, [f for f in fields if f[1].size])
 
     if n == 0:
@@ -671,3 +683,95 @@ def decode_message(raw: bytes | memoryview, msgtype: str) -> object:
     except (SerdeError, KeyError) as err:
         msg = f"cannot decode a {msgtype} message: {err}"
         raise BagError(msg) from err
+
+
+# ---------------------------------------------------------------------------------------------
+# One message at a time, for the live node
+#
+# The node takes each Imu as raw CDR and publishes its answers as raw CDR: rclpy's conversion of
+# a message to and from its Python object costs tens of microseconds, these a microsecond or two.
+
+
+class ImuSample(NamedTuple):
+    """One ``sensor_msgs/msg/Imu``, units as in :class:`ImuBatch` (the covariances but one left out)."""
+
+    stamp_ns: int
+    frame_id: str
+    orientation: tuple[float, float, float, float]  # x, y, z, w
+    #: orientation_covariance[0]; -1 means the IMU gives no orientation (message comment).
+    orientation_cov0: float
+    angular_velocity: tuple[float, float, float]  # rad/s
+    linear_acceleration: tuple[float, float, float]  # m/s^2
+
+
+_HEAD_LE: Final = struct.Struct("<iII")  # stamp sec, stamp nanosec, frame_id byte count
+# The 37 float64 after the header, only those the node uses: orientation (4) and its covariance's
+# first element, angular velocity (3, after 8 more covariance values) and linear acceleration (3).
+_IMU_USED_LE: Final = struct.Struct("<5d64x3d72x3d72x")
+
+
+def decode_imu_message(raw: bytes | bytearray | memoryview) -> ImuSample | str:
+    """Decode one raw CDR Imu; a bad message gives the reason as a string, never an exception.
+
+    Accepts and refuses exactly what :func:`decode_imu_buffer` does, with the same reasons.
+    """
+    ln = len(raw)
+    if ln < 16:
+        return _REASONS[1]
+    if raw[0] != 0 or raw[1] not in (0, 1):
+        return _REASONS[3]
+    if raw[1] == 0:
+        return _REASONS[2]
+    sec, nsec, slen = _HEAD_LE.unpack_from(raw, 4)
+    body = ln - 4
+    if slen == 0:
+        return _REASONS[4]
+    if 12 + slen > body:
+        return _REASONS[5]
+    if raw[4 + 12 + slen - 1] != 0:
+        return _REASONS[6]
+    q = (12 + slen + 7) & ~7
+    if body < q + 8 * _IMU_N_F64:
+        return _REASONS[7]
+    if body > q + 8 * _IMU_N_F64 + 3:
+        return _REASONS[8]
+    try:
+        frame = bytes(raw[16 : 16 + slen - 1]).decode()
+    except UnicodeDecodeError:
+        return _REASONS[_STATUS_BAD_UTF8]
+    v = _IMU_USED_LE.unpack_from(raw, 4 + q)
+    return ImuSample(sec * _NS_PER_S + nsec, frame, v[0:4], v[4], v[5:8], v[8:11])
+
+
+class StampedTemplate:
+    """One message layout with a fixed frame id; per message only the stamp and float64 runs change.
+
+    Not thread-safe: each publishing thread keeps its own.
+    """
+
+    _STAMP: Final = struct.Struct("<iI")
+
+    def __init__(self, template: _Template, stamp_at: int, runs: Sequence[tuple[int, int]]) -> None:
+        self._buf = bytearray(template.data)
+        self._stamp_at = stamp_at
+        self._runs = [(at, struct.Struct(f"<{count}d")) for at, count in runs]
+
+    def encode(self, stamp_ns: int, *runs: Sequence[float]) -> bytes:
+        """The message with ``stamp_ns`` and one sequence of floats per run, in layout order."""
+        buf = self._buf
+        self._STAMP.pack_into(buf, self._stamp_at, *divmod(stamp_ns, _NS_PER_S))
+        for (at, packer), values in zip(self._runs, runs, strict=True):
+            packer.pack_into(buf, at, *values)
+        return bytes(buf)
+
+
+def accel_stamped_template(frame_id: str) -> StampedTemplate:
+    """``geometry_msgs/msg/AccelStamped``; ``encode(stamp_ns, (lx, ly, lz, ax, ay, az))``."""
+    t, stamp_at, at = _accel_stamped_layout(frame_id)
+    return StampedTemplate(t, stamp_at, [(at, 6)])
+
+
+def joint_state_template(frame_id: str, names: Sequence[str]) -> StampedTemplate:
+    """``sensor_msgs/msg/JointState`` without effort; ``encode(stamp_ns, position, velocity)``."""
+    t, stamp_at, (pos_at, vel_at) = _joint_state_layout(frame_id, names, with_effort=False)
+    return StampedTemplate(t, stamp_at, [(pos_at, len(names)), (vel_at, len(names))])

@@ -159,6 +159,10 @@ def test_decode_rejects_malformed_messages_naming_the_index(make_bad: Callable[[
         cdr.decode_imu_batch(raws)
     assert reason_part in str(info.value)
 
+    one = cdr.decode_imu_message(bad)  # the live node's decoder refuses it for the same reason
+    assert isinstance(one, str) and one == str(info.value).split(": ", 1)[1].split("; check")[0]
+    assert reason_part in one
+
     buf, offsets, lengths = cdr.join_raw(raws)
     result = cdr.decode_imu_buffer(buf, offsets, lengths)
     assert result.rejected_index.tolist() == [2]
@@ -174,6 +178,49 @@ def test_decode_rejects_big_endian_cdr() -> None:
     assert be[:2] == b"\x00\x00"
     with pytest.raises(BagError, match=r"Imu message 1 cannot be decoded: big-endian CDR"):
         cdr.decode_imu_batch([_good_raw(), be])
+
+
+def test_decode_one_message_refuses_big_endian_too() -> None:
+    batch = _random_imu_batch(1, np.random.default_rng(4), "imu")
+    be = _serialize(_rosbags_imu(batch, 0), IMU, little_endian=False)
+    reason = cdr.decode_imu_message(be)
+    assert isinstance(reason, str) and reason.startswith("big-endian CDR")
+
+
+@pytest.mark.parametrize("frame_len", FRAME_LENGTHS)
+def test_decode_one_message_gives_what_the_batch_decoder_gives(frame_len: int) -> None:
+    """The live node decodes one message at a time; the replay in bulk. Same numbers, bit for bit."""
+    rng = np.random.default_rng(40 + frame_len)
+    frame = "é" * (frame_len // 2) + "f" * (frame_len % 2)  # multi-byte UTF-8 moves the alignment
+    batch = _random_imu_batch(6, rng, frame)
+    raws = cdr.encode_imu_batch(batch)
+    raws[-1] = raws[-1] + b"\x00\x00\x00"  # trailing padding, as rosbags tolerates
+    decoded = cdr.decode_imu_batch(raws)
+    for i, raw in enumerate(raws):
+        one = cdr.decode_imu_message(raw)
+        assert isinstance(one, cdr.ImuSample), one
+        assert one.stamp_ns == int(decoded.stamp_ns[i]) and one.frame_id == frame
+        assert one.orientation == tuple(decoded.orientation[i])
+        assert one.orientation_cov0 == decoded.orientation_cov[i, 0]
+        assert one.angular_velocity == tuple(decoded.angular_velocity[i])
+        assert one.linear_acceleration == tuple(decoded.linear_acceleration[i])
+
+
+@pytest.mark.parametrize("frame", ["", "npts", "patient_frame"])
+def test_live_templates_give_the_batch_encoders_bytes(frame: str) -> None:
+    rng = np.random.default_rng(41)
+    n = 5
+    stamps = rng.integers(-(2**31) * 10**9, 2**31 * 10**9, size=n)
+    linear, angular = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    names = ["q1", "q2", "q3"]
+    accel, state = cdr.accel_stamped_template(frame), cdr.joint_state_template(frame, names)
+    got_accel = [accel.encode(int(stamps[i]), (*linear[i], *angular[i])) for i in range(n)]
+    got_state = [state.encode(int(stamps[i]), linear[i], angular[i]) for i in range(n)]
+    # Each result is its own bytes: encoding the next message does not change the last one.
+    assert got_accel == cdr.encode_accel_stamped_batch(stamps, frame, linear, angular)
+    assert got_state == cdr.encode_joint_state_batch(stamps, frame, names, linear, angular)
+    with pytest.raises(ValueError, match="zip"):
+        state.encode(0, linear[0])  # a run missing
 
 
 def test_decode_buffer_with_gaps_and_mixed_frames() -> None:

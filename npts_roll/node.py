@@ -1,23 +1,32 @@
 """``roll_node``: floor IMU messages in, pipeline, predictions, spectra and metrics out.
 
 The only module that imports rclpy and message packages. It is a thin layer: every number it
-publishes comes from :class:`npts_roll.pipeline.Pipeline` (one ``push`` per IMU message, in the
-subscription callback) and :class:`npts_roll.monitoring.Monitor` (fed in blocks and read from a
+publishes comes from :class:`npts_roll.pipeline.Pipeline` (one ``push`` per IMU message, as it
+is taken) and :class:`npts_roll.monitoring.Monitor` (fed in blocks and read from a
 timer). Topic names, QoS and layouts are those of :mod:`npts_roll.topics` (``docs/topics.md``).
 
 Real time
 ---------
-The single-threaded executor runs three kinds of callbacks, never concurrently: the IMU
-subscription (per sample: screen, condition, integrate, publish three messages; about 40 us of
-Python in a warm loop, and the samples already queued are taken in the same callback), the
-spectra/metrics timer (``psd_rate_hz``) and the 1 Hz diagnostics timer. Both timers
-run on the steady clock, so they tick with ``use_sim_time`` and no ``/clock`` as well.
-Nothing blocks and no backlog can grow without bound: the input queue is KEEP_LAST
+The IMU path has a thread of its own (:class:`_ImuThread`): it waits on the IMU subscription
+alone, takes every queued message as raw CDR, decodes it (:func:`npts_roll.cdr.decode_imu_message`),
+pushes it through the pipeline and publishes the three answers as raw CDR from templates, each
+sample as it is taken. rclpy's executors rebuild a wait set of every entity of the node in
+Python for each message and convert each message to and from a Python object; on this kind of
+machine that alone is most of a core at 1 kHz. Everything else stays with the executor that
+spins the node: parameters, the spectra/metrics timer (``psd_rate_hz``), the 1 Hz diagnostics
+timer, the monitor. One lock, held by the IMU thread per burst of samples and by the executor
+while it swaps the pipeline or reads the counters, makes a change land between two samples.
+A per-sample topic nobody subscribes to is neither encoded nor published (its publisher's
+"matched" event, handled in the IMU thread, says when a subscriber comes or goes).
+
+Both timers run on the steady clock, so they tick with ``use_sim_time`` and no ``/clock`` as
+well. Nothing blocks and no backlog can grow without bound: the input queue is KEEP_LAST
 ``imu_qos_depth``, so the middleware drops the oldest samples when the node falls behind, and a
 sample whose arrival lags its stamp by more than ``max_lag_s`` beyond the recent best is dropped
 before any work (counted as ``dropped.lag``). Lag is measured against the smallest
 arrival-minus-stamp offset of the last seconds, so a sensor or bag clock that is not the host's
-clock does not count as lag; an idle input (a paused replay) or a stamp jump re-arms it.
+clock does not count as lag; an idle input (a paused replay) or a stamp jump re-arms it. A
+message that is not a decodable Imu is counted as ``rejected.undecodable`` with its reason.
 
 Parameters
 ----------
@@ -40,12 +49,14 @@ values (``model.r_m`` with ``model.h_m``) together with ``set_parameters_atomica
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import inspect
 import math
 import os
 import re
 import sys
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -58,22 +69,26 @@ from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import AccelStamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import (
     PublisherEventCallbacks,
     QoSMessageLostInfo,
+    QoSPublisherMatchedInfo,
     SubscriptionEventCallbacks,
     UnsupportedEventTypeError,
 )
-from rclpy.exceptions import InvalidHandle, ParameterException
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.guard_condition import GuardCondition
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from . import topics
+from . import cdr, topics
 from .conditioning import ConditioningConfig
 from .errors import NptsRollError, ParameterError
 from .integrate import TABLEAUX, IntegratorConfig
@@ -321,8 +336,13 @@ class NodeSettings:
 _REBUILD_PREFIXES = (ROS_PREFIX, "conditioning.")
 #: An input idle this long, or stamps jumping back this far, re-arm the lag baseline [ns].
 _REARM_NS = 200_000_000
-#: Most queued samples one subscription callback takes after its own.
-_DRAIN_MAX = 64
+#: Most queued samples the IMU thread takes under one hold of the lock.
+_BURST_MAX = 64
+#: How long the IMU thread waits before looking at its stop flag again [ns].
+_PUMP_WAIT_NS = 100_000_000
+#: Rows kept for the spectra; the executor is asked to take them when _FLUSH_AT are waiting.
+_ROWS_CAP = 65536
+_FLUSH_AT = 8192
 #: Stamp intervals kept per diagnostics period to estimate the nominal one.
 _N_INTERVALS = 256
 _REBUILD_NAMES = ("dt_s", "integrator_scheme")
@@ -361,6 +381,83 @@ def _column_map() -> tuple[dict[str, tuple[int, float]], list[int]]:
 # --- the node ------------------------------------------------------------------------------------
 
 
+class _ImuThreadGroup(ReentrantCallbackGroup):
+    """Keeps the IMU subscription, the per-sample publishers and their events out of every executor.
+
+    :class:`_ImuThread` waits on them itself. (With rmw_fastrtps, an executor waiting on the
+    subscription's message-lost event alone is woken by every message: measured, a core's worth
+    of empty wakes at 1 kHz.)
+    """
+
+    def can_execute(self, entity: Any) -> bool:
+        return False
+
+
+class _ImuThread:
+    """The IMU path: a thread that waits on the IMU subscription and answers each sample.
+
+    rclpy's executors rebuild a wait set of every entity of the node (parameter services,
+    timers, guard conditions, events) in Python for each message they take; measured here, that
+    and the message conversions cost about 0.6 ms of a core per message, most of a core at
+    1 kHz. This thread waits on a wait set of the subscription, a guard condition to stop it and
+    the events of the IMU group, filled once per wake as rclpy's own ``wait_for_message`` does,
+    and takes every queued sample. The executor keeps everything else: parameters, timers, the
+    spectra and diagnostics.
+    """
+
+    def __init__(self, node: RollNode) -> None:
+        self._node = node
+        self._stopping = False
+        self._wake = GuardCondition(None, None, context=node.context)
+        self.error: BaseException | None = None
+        self.wakes = 0
+        self._thread = threading.Thread(target=self._run, name="npts_roll_imu", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stopping = True
+        # The context may already be shut down (a signal); the wait then times out on its own.
+        with contextlib.suppress(Exception):
+            self._wake.trigger()
+        self._thread.join(timeout=5.0)
+        self._wake.destroy()
+
+    def _run(self) -> None:
+        node = self._node
+        context = node.context
+        sub = node._imu_sub
+        # Its own QoS events and the matched events of the three per-sample publishers.
+        events: list[Any] = [handler for entity in (sub, node._npts_pub, node._patient_pub, node._state_pub)
+                             for handler in entity.event_handlers]  # type: ignore[union-attr]  # a list, annotated as one
+        handle = context.handle
+        if handle is None:  # pragma: no cover - a node always has an initialized context
+            return
+        try:
+            with contextlib.ExitStack() as held:  # in use: not destroyed under the thread
+                for entity in (handle, sub.handle, self._wake.handle, *events):
+                    held.enter_context(entity)
+                wait_set = _rclpy.WaitSet(1, 1, 0, 0, 0, len(events), handle)
+                while not self._stopping and context.ok():
+                    wait_set.clear_entities()
+                    wait_set.add_subscription(sub.handle)
+                    wait_set.add_guard_condition(self._wake.handle)
+                    for event in events:
+                        event.add_to_wait_set(wait_set)
+                    wait_set.wait(_PUMP_WAIT_NS)
+                    self.wakes += 1
+                    for event in events:
+                        if event.is_ready(wait_set) and (info := event.take_data()):
+                            event.callback(info)
+                    while not self._stopping and node._take_burst():
+                        pass
+        except Exception as exc:
+            if not self._stopping and context.ok():  # not just the context going away at shutdown
+                self.error = exc
+                node.get_logger().error(f"IMU thread stopped: {exc!r}")
+
+
 @dataclass
 class _Period:
     """What happened since the last diagnostics tick."""
@@ -371,6 +468,7 @@ class _Period:
     lag_max_ns: int = 0
     lag_drops: int = 0
     answered: int = 0
+    undecodable: int = 0
     first_stamp_ns: int = 0
     last_stamp_ns: int = 0
 
@@ -380,6 +478,9 @@ class RollNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(topics.NODE_NAME, **kwargs)
+        # Held by the IMU thread for each burst of samples and by the executor's callbacks while
+        # they read or replace what the samples use, so a change lands between two samples.
+        self._lock = threading.Lock()
         self._specs = {s.name: s for s in parameter_specs()}
         self._values: dict[str, Any] = {name: s.default for name, s in self._specs.items()}
         self._declaring = True
@@ -390,7 +491,10 @@ class RollNode(Node):
         self.settings = NodeSettings.from_values(self._values)  # the cross-field checks of the initial set
         s = self.settings
 
-        self._cols, self._state_cols = _column_map()
+        cols, self._state_cols = _column_map()
+        # In message order: npts linear y, z and angular x; patient linear y, z.
+        self._out_cols = [cols[n] for n in ("npts_lateral_m_s2", "npts_vertical_m_s2", "npts_roll_acc_rad_s2",
+                                            "patient_lateral_m_s2", "patient_vertical_m_s2")]
         self._warm_up()
         self.pipeline = s.make_pipeline()
         self._use_orientation = s.conditioning.use_orientation
@@ -398,25 +502,22 @@ class RollNode(Node):
         self.monitor_error = ""
         self._new_monitor()
 
-        # Block of answered rows waiting for the monitor (flushed by the spectra timer or when full).
-        self._cap = 8192
+        # Block of answered rows waiting for the monitor (taken by the spectra timer, or by the
+        # executor when the IMU thread triggers _flush_gc; rows past the cap are counted, not kept).
+        self._cap = _ROWS_CAP
+        self.spectra_skipped = 0
         self._buf_stamp = np.zeros(self._cap, dtype=np.int64)
         self._buf_status = np.zeros(self._cap, dtype=np.int8)
         self._buf_rows = np.zeros((self._cap, N_COLS))
         self._n_buf = 0
 
-        # Pre-created output messages; only numbers and the stamp change per sample.
-        self._npts_msg = AccelStamped()
-        self._patient_msg = AccelStamped()
-        self._state_msg = JointState()
-        self._state_msg.name = list(topics.STATE_JOINTS)
+        # Output messages as CDR templates: only the stamp and the numbers change per sample.
         self._set_frames(s)
-        self._npts_lin = self._npts_msg.accel.linear
-        self._npts_ang = self._npts_msg.accel.angular
-        self._patient_lin = self._patient_msg.accel.linear
 
         # Counters beyond the pipeline's.
         self.received = 0
+        self.undecodable = 0
+        self.last_undecodable = ""
         self.lag_drops = 0
         self.middleware_lost = 0
         self.missed_by_stamp = 0
@@ -439,9 +540,17 @@ class RollNode(Node):
 
         out_qos = _to_qos(s.output_qos)
         low_qos = _to_qos(topics.low_rate_qos(s.output_qos))
-        self._npts_pub = self._publisher(AccelStamped, topics.NPTS_ACCEL, out_qos)
-        self._patient_pub = self._publisher(AccelStamped, topics.PATIENT_ACCEL, out_qos)
-        self._state_pub = self._publisher(JointState, topics.NPTS_STATE, out_qos)
+        # The three per-sample topics belong to the IMU thread, their "matched" events too: a topic
+        # nobody subscribes to is neither encoded nor published. Publishing only ever reaches the
+        # subscribers the writer has matched, so skipping at a count of zero loses nothing.
+        self._imu_group = _ImuThreadGroup()
+        self._live = [False, False, False]
+        self._npts_pub, self._patient_pub, self._state_pub = (
+            self._publisher(msg_type, topic, out_qos, matched=self._matched_callback(i))
+            for i, (msg_type, topic) in enumerate(((AccelStamped, topics.NPTS_ACCEL), (AccelStamped, topics.PATIENT_ACCEL),
+                                                   (JointState, topics.NPTS_STATE))))
+        for i, pub in enumerate((self._npts_pub, self._patient_pub, self._state_pub)):
+            self._live[i] = pub.get_subscription_count() > 0
         self._psd_pubs = {key: self._publisher(Float64MultiArray, topic, low_qos) for key, topic in topics.PSD_TOPICS.items()}
         self._metrics_pub = self._publisher(JointState, topics.VIBRATION_PATIENT, low_qos)
         self._diag_pub = self._publisher(DiagnosticArray, topics.DIAGNOSTICS, _to_qos(topics.DIAGNOSTICS_QOS))
@@ -450,11 +559,14 @@ class RollNode(Node):
         self._psd_msgs: dict[str, Float64MultiArray] = {}
 
         imu_qos = _to_qos(s.imu_qos, qos_profile_sensor_data)
+        group = self._imu_group
         try:
             events = SubscriptionEventCallbacks(message_lost=self._on_message_lost)
-            self._imu_sub = self.create_subscription(Imu, topics.IMU, self._on_imu, imu_qos, event_callbacks=events)
+            self._imu_sub = self.create_subscription(Imu, topics.IMU, self._on_imu, imu_qos, raw=True,
+                                                     callback_group=group, event_callbacks=events)
         except UnsupportedEventTypeError:  # pragma: no cover - rmw without message-lost events
-            self._imu_sub = self.create_subscription(Imu, topics.IMU, self._on_imu, imu_qos)
+            self._imu_sub = self.create_subscription(Imu, topics.IMU, self._on_imu, imu_qos, raw=True, callback_group=group)
+        self._flush_gc = self.create_guard_condition(self._flush)
 
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._psd_timer = self.create_timer(1.0 / s.psd_rate_hz, self._on_psd_timer, clock=self._steady)
@@ -466,8 +578,18 @@ class RollNode(Node):
             f"({s.output_qos.reliability}); {s.integrator.scheme} dt {s.integrator.dt_s * 1e3:g} ms, "
             f"K {s.params.K_n_per_m:g} N/m, C {s.params.C_ns_per_m:g} N s/m"
         )
+        self._pump = _ImuThread(self)
+        self._pump.start()
 
-    def _publisher(self, msg_type: Any, topic: str, qos: QoSProfile) -> Any:
+    def destroy_node(self) -> None:
+        """Stop the IMU thread first: it uses the subscription and the publishers."""
+        pump = getattr(self, "_pump", None)
+        if pump is not None:
+            pump.stop()
+        super().destroy_node()
+
+    def _publisher(self, msg_type: Any, topic: str, qos: QoSProfile,
+                   matched: Callable[[QoSPublisherMatchedInfo], None] | None = None) -> Any:
         """A publisher without rclpy's default QoS-event handlers.
 
         Each handler is one more entity in the wait set the executor rebuilds for every sample;
@@ -475,7 +597,17 @@ class RollNode(Node):
         with an incompatible QoS is still told so, on its own side; the IMU subscription keeps
         its handlers, so a floor IMU publisher offering an incompatible QoS is logged here.
         """
-        return self.create_publisher(msg_type, topic, qos, event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
+        if matched is None:
+            return self.create_publisher(msg_type, topic, qos,
+                                         event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
+        return self.create_publisher(msg_type, topic, qos, callback_group=self._imu_group,
+                                     event_callbacks=PublisherEventCallbacks(matched=matched, use_default_callbacks=False))
+
+    def _matched_callback(self, index: int) -> Callable[[QoSPublisherMatchedInfo], None]:
+        def matched(info: QoSPublisherMatchedInfo) -> None:  # in the IMU thread, between bursts
+            self._live[index] = info.current_count > 0
+
+        return matched
 
     # --- parameters ------------------------------------------------------------------------------
 
@@ -494,11 +626,12 @@ class RollNode(Node):
             return SetParametersResult(successful=False, reason=str(exc))
         changed = {p.name for p in params if p.name in self._specs and candidate[p.name] != self._values[p.name]}
         self._values = candidate
-        self._apply(settings, changed)
+        with self._lock:
+            self._apply(settings, changed)
         return SetParametersResult(successful=True)
 
     def _apply(self, settings: NodeSettings, changed: set[str]) -> None:
-        """Apply validated settings between two samples (callbacks never interleave)."""
+        """Apply validated settings between two samples (the caller holds the lock)."""
         old = self.settings
         self.settings = settings
         if any(n.startswith(_REBUILD_PREFIXES) or n in _REBUILD_NAMES for n in changed):
@@ -518,9 +651,9 @@ class RollNode(Node):
         self._max_lag_ns = int(settings.max_lag_s * NS_PER_S)
 
     def _set_frames(self, s: NodeSettings) -> None:
-        self._npts_msg.header.frame_id = s.npts_frame_id
-        self._state_msg.header.frame_id = s.npts_frame_id
-        self._patient_msg.header.frame_id = s.patient_frame_id
+        self._npts_tpl = cdr.accel_stamped_template(s.npts_frame_id)
+        self._patient_tpl = cdr.accel_stamped_template(s.patient_frame_id)
+        self._state_tpl = cdr.joint_state_template(s.npts_frame_id, topics.STATE_JOINTS)
 
     def _new_monitor(self) -> None:
         try:
@@ -545,32 +678,40 @@ class RollNode(Node):
     def _on_message_lost(self, info: QoSMessageLostInfo) -> None:
         self.middleware_lost += int(info.total_count_change)
 
-    def _on_imu(self, msg: Imu) -> None:
-        """The subscription callback: this sample, then any that queued meanwhile.
+    def _on_imu(self, raw: bytes) -> None:
+        """The subscription's callback, should an executor ever run it: what the IMU thread does."""
+        with self._lock:
+            self._on_raw(raw)
 
-        The single-threaded executor rebuilds its wait set for every message it takes, which
-        costs more than the sample's own work; taking the samples already waiting in the queue
-        here (at most ``_DRAIN_MAX``, so the timers still run) pays that once per burst.
-        """
-        self._on_sample(msg)
-        handle = self._imu_sub.handle
-        for _ in range(_DRAIN_MAX):
-            try:
-                with handle:
-                    taken = handle.take_message(Imu, False)
-            except InvalidHandle:  # pragma: no cover - destroyed while draining, at shutdown
-                return
-            if taken is None:
-                return
-            self._on_sample(taken[0])
+    def _take_burst(self) -> bool:
+        """Answer up to ``_BURST_MAX`` queued samples under one hold of the lock; False once empty."""
+        take = self._imu_sub.handle.take_message
+        with self._lock:
+            for _ in range(_BURST_MAX):
+                taken = take(Imu, True)
+                if taken is None:
+                    return False
+                self._on_raw(taken[0])
+        return True
 
-    def _on_sample(self, msg: Imu) -> None:
+    def _on_raw(self, raw: bytes) -> None:
+        """One raw CDR Imu: decoded here, so rclpy never builds the Python message (see module doc)."""
+        sample = cdr.decode_imu_message(raw)
+        if isinstance(sample, str):
+            self.received += 1
+            self.undecodable += 1
+            self.last_undecodable = sample
+            self._period.callbacks += 1
+            self._period.undecodable += 1
+            return
+        self._on_sample(sample)
+
+    def _on_sample(self, sample: cdr.ImuSample) -> None:
         t0 = time.perf_counter_ns()
         period = self._period
         period.callbacks += 1
         self.received += 1
-        stamp = msg.header.stamp
-        stamp_ns = stamp.sec * NS_PER_S + stamp.nanosec
+        stamp_ns = sample.stamp_ns
         # Lag: arrival minus stamp, above the best offset of the last seconds (see module doc).
         mono = time.monotonic_ns()
         offset = mono - stamp_ns
@@ -600,64 +741,55 @@ class RollNode(Node):
             self.lag_drops += 1
             period.lag_drops += 1
             return
-        a = msg.linear_acceleration
-        w = msg.angular_velocity
         q = None
-        if self._use_orientation and msg.orientation_covariance[0] != -1.0:
-            o = msg.orientation
-            q = (o.x, o.y, o.z, o.w)
-        code, row = self.pipeline.push(stamp_ns, (a.x, a.y, a.z), (w.x, w.y, w.z), q)
+        if self._use_orientation and sample.orientation_cov0 != -1.0:
+            q = sample.orientation
+        code, row = self.pipeline.push(stamp_ns, sample.linear_acceleration, sample.angular_velocity, q)
         if row is not None:
             r = row.tolist()
-            cols = self._cols
-            c, sgn = cols["npts_lateral_m_s2"]
-            self._npts_lin.y = sgn * r[c]
-            c, sgn = cols["npts_vertical_m_s2"]
-            self._npts_lin.z = sgn * r[c]
-            c, sgn = cols["npts_roll_acc_rad_s2"]
-            self._npts_ang.x = sgn * r[c]
-            c, sgn = cols["patient_lateral_m_s2"]
-            self._patient_lin.y = sgn * r[c]
-            c, sgn = cols["patient_vertical_m_s2"]
-            self._patient_lin.z = sgn * r[c]
+            (c0, s0), (c1, s1), (c2, s2), (c3, s3), (c4, s4) = self._out_cols
             sc = self._state_cols
-            js = self._state_msg
-            js.position = [r[sc[0]], r[sc[1]], r[sc[2]]]
-            js.velocity = [r[sc[3]], r[sc[4]], r[sc[5]]]
-            self._npts_msg.header.stamp = stamp
-            self._patient_msg.header.stamp = stamp
-            js.header.stamp = stamp
-            self._npts_pub.publish(self._npts_msg)
-            self._patient_pub.publish(self._patient_msg)
-            self._state_pub.publish(js)
+            npts_live, patient_live, state_live = self._live
+            if npts_live:
+                self._npts_pub.publish(self._npts_tpl.encode(stamp_ns, (0.0, s0 * r[c0], s1 * r[c1], s2 * r[c2], 0.0, 0.0)))
+            if patient_live:
+                self._patient_pub.publish(self._patient_tpl.encode(stamp_ns, (0.0, s3 * r[c3], s4 * r[c4], 0.0, 0.0, 0.0)))
+            if state_live:
+                self._state_pub.publish(self._state_tpl.encode(stamp_ns, (r[sc[0]], r[sc[1]], r[sc[2]]),
+                                                               (r[sc[3]], r[sc[4]], r[sc[5]])))
             # Queue the row for the spectra and metrics.
             n = self._n_buf
-            self._buf_stamp[n] = stamp_ns
-            self._buf_status[n] = code
-            self._buf_rows[n] = row
-            self._n_buf = n + 1
+            if n < self._cap:
+                self._buf_stamp[n] = stamp_ns
+                self._buf_status[n] = code
+                self._buf_rows[n] = row
+                self._n_buf = n + 1
+                if n + 1 == _FLUSH_AT:
+                    self._flush_gc.trigger()
+            else:  # the executor has not taken the rows for a long while
+                self.spectra_skipped += 1
             if not period.answered:
                 period.first_stamp_ns = stamp_ns
             period.answered += 1
             period.last_stamp_ns = stamp_ns
             self._last_stamp_ns = stamp_ns
-            if n + 1 == self._cap:
-                self._flush()
         dt = time.perf_counter_ns() - t0
         period.proc_ns += dt
         if dt > period.proc_max_ns:
             period.proc_max_ns = dt
         if not self._hardware_id:
-            self._hardware_id = msg.header.frame_id
+            self._hardware_id = sample.frame_id
 
     # --- spectra and metrics ---------------------------------------------------------------------
 
     def _flush(self) -> None:
-        n = self._n_buf
-        self._n_buf = 0
-        if n == 0 or self.monitor is None:
-            return
-        pred = Predictions.from_rows(self._buf_stamp[:n].copy(), self._buf_status[:n].copy(), self._buf_rows[:n].copy())
+        """Hand the waiting rows to the monitor (executor thread; only the copy holds the lock)."""
+        with self._lock:
+            n = self._n_buf
+            self._n_buf = 0
+            if n == 0 or self.monitor is None:
+                return
+            pred = Predictions.from_rows(self._buf_stamp[:n].copy(), self._buf_status[:n].copy(), self._buf_rows[:n].copy())
         try:
             self.monitor.push(pred)
         except NptsRollError as exc:
@@ -718,6 +850,14 @@ class RollNode(Node):
         self._run_n = 0
 
     def _on_diag_timer(self) -> None:
+        with self._lock:  # the IMU thread's counters and run bookkeeping, read and reset together
+            status = self._diag_status()
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [status]
+        self._diag_pub.publish(array)
+
+    def _diag_status(self) -> DiagnosticStatus:
         now = time.monotonic_ns()
         elapsed_s = max((now - self._last_diag_mono_ns) * 1e-9, 1e-3)
         self._last_diag_mono_ns = now
@@ -761,6 +901,12 @@ class RollNode(Node):
         if rejected_now:
             level = max(level, DiagnosticStatus.WARN)
             notes.append("rejected " + ", ".join(f"{v} {k}" for k, v in rejected_now.items()))
+        if p.undecodable:
+            level = max(level, DiagnosticStatus.WARN)
+            notes.append(f"{p.undecodable} floor/imu messages not decodable: {self.last_undecodable}")
+        if self.spectra_skipped:
+            level = max(level, DiagnosticStatus.WARN)
+            notes.append(f"{self.spectra_skipped} samples left out of the spectra (the executor fell behind)")
         if self.monitor_error:
             level = max(level, DiagnosticStatus.WARN)
             notes.append(self.monitor_error)
@@ -776,6 +922,7 @@ class RollNode(Node):
         }
         for k, v in counters.rejected.items():
             kv[topics.DIAG_REJECTED_PREFIX + k] = str(v)
+        kv[topics.DIAG_REJECTED_PREFIX + "undecodable"] = str(self.undecodable)
         kv[topics.DIAG_DROPPED_PREFIX + "lag"] = str(self.lag_drops)
         kv[topics.DIAG_DROPPED_PREFIX + "middleware"] = str(self.middleware_lost)
         kv[topics.DIAG_DROPPED_PREFIX + "missed_by_stamp"] = str(self.missed_by_stamp)
@@ -789,20 +936,19 @@ class RollNode(Node):
             topics.DIAG_KEEPS_UP: "true" if keeps_up else "false",
             "integrator_steps": str(self.pipeline.steps),
             "spectra_fs_hz": f"{self.monitor.fs_hz:g}" if self.monitor and self.monitor.fs_hz else "estimating",
+            "spectra_skipped": str(self.spectra_skipped),
         })
         kv.update(self.settings.summary())
 
         status = DiagnosticStatus(level=level, name=self._diag_name, message="; ".join(notes),
                                   hardware_id=self._hardware_id)
         status.values = [KeyValue(key=k, value=v) for k, v in kv.items()]
-        array = DiagnosticArray()
-        array.header.stamp = self.get_clock().now().to_msg()
-        array.status = [status]
-        self._diag_pub.publish(array)
+        return status
 
     def final_report(self) -> str:
         c = self.pipeline.counters
-        rejected = ", ".join(f"{k} {v}" for k, v in c.rejected.items() if v) or "none"
+        counts = {**c.rejected, "undecodable": self.undecodable}
+        rejected = ", ".join(f"{k} {v}" for k, v in counts.items() if v) or "none"
         return (f"npts_roll roll_node stopped: received {self.received}, answered {c.answered}, rejected {rejected}, "
                 f"dropped for lag {self.lag_drops}, lost in the middleware {self.middleware_lost}")
 

@@ -344,7 +344,8 @@ def test_every_accepted_sample_is_answered_once_with_the_offline_numbers(client:
     assert d[topics.DIAG_DROPPED_PREFIX + "lag"] == "0"
     assert d[topics.DIAG_DROPPED_PREFIX + "missed_by_stamp"] == "0"  # rejected is not missing
     assert d[topics.DIAG_KEEPS_UP] in ("true", "false")  # timing: not asserted on a shared machine
-    assert float(d["processing_mean_us"]) > 0.0
+    # Per diagnostics period: the period that took the samples reports their processing time.
+    assert max(float(kv.value) for st in client.out.diagnostics for kv in st.values if kv.key == "processing_mean_us") > 0.0
     assert any(s.level == b"\x01" and "nonfinite" in s.message for s in client.out.diagnostics), \
         [s.message for s in client.out.diagnostics]
 
@@ -470,6 +471,70 @@ def test_valid_changes_apply_between_samples_from_equilibrium(harness: Harness, 
     assert not np.allclose(old.npts_vertical_m_s2, pred.npts_vertical_m_s2, atol=1e-6)
 
 
+def test_changes_while_samples_stream_land_between_samples(harness: Harness, client: Client, roll_node: NodeProcess) -> None:
+    """The IMU thread answers while the executor applies parameter changes: nothing lost, doubled or torn."""
+    from rclpy.parameter import Parameter
+
+    pc = param_client(harness, f"{NS}/{topics.NODE_NAME}")
+    client.out.clear()
+    stamps, acc, gyro = samples(1200, T0_NS + 200 * 1_000_000_000, seed=11)
+    futures = []
+    for k, chunk in enumerate(np.array_split(np.arange(stamps.size), 12)):
+        client.publish(stamps[chunk], acc[chunk], gyro[chunk])
+        futures.append(pc.set_parameters([Parameter("model.K_n_per_m", value=300000.0 + 10000.0 * (k % 2))]))
+    for future in futures:
+        assert harness.call(future).results[0].successful
+    harness.spin_until(lambda: min(len(client.out.patient), len(client.out.state)) >= stamps.size, 30.0,
+                       "answers through the changes")
+    assert sorted(client.out.patient) == sorted(client.out.state) == [int(s) for s in stamps]
+    assert client.out.duplicates == 0
+    assert all(np.isfinite(m.accel.linear.z) for m in client.out.patient.values())
+    assert "IMU thread stopped" not in roll_node.output
+
+
+def test_undecodable_messages_are_counted_and_the_node_goes_on(client: Client) -> None:
+    """Raw bytes that are no Imu (truncated, wrong encapsulation) are counted by reason, never answered."""
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import Imu
+
+    h = client.h
+    before = int(client.latest_diag().get(topics.DIAG_REJECTED_PREFIX + "undecodable", "0"))
+    client.out.clear()
+    stamps, acc, gyro = samples(40, T0_NS + 50 * 1_000_000_000, seed=8)
+    client.publish(stamps[:20], acc[:20], gyro[:20])
+    good = bytes(serialize_message(Imu()))
+    client.imu_pub.publish(good[:40])  # truncated
+    client.imu_pub.publish(b"\x00\x07" + good[2:])  # not CDR_LE
+    client.publish(stamps[20:], acc[20:], gyro[20:])
+    h.spin_until(lambda: len(client.out.patient) >= 40, 30.0, "answers around the bad messages")
+    assert sorted(client.out.patient) == [int(s) for s in stamps]
+    h.spin_until(lambda: client.latest_diag().get(topics.DIAG_REJECTED_PREFIX + "undecodable") == str(before + 2), 10.0,
+                 "the bad messages counted")
+    assert any("not decodable" in s.message and "unknown CDR encapsulation" in s.message for s in client.out.diagnostics)
+
+
+def test_a_topic_subscribed_again_is_published_again(client: Client) -> None:
+    """Per-sample topics without subscribers are skipped; a new subscriber gets the samples after its match."""
+    from sensor_msgs.msg import JointState
+
+    h, node = client.h, client.h.node
+    node.destroy_subscription(client.subs[2])
+    h.spin_until(_after(0.5), 1.0, "the node seeing the subscriber go")
+    client.out.clear()
+    stamps, acc, gyro = samples(60, T0_NS + 60 * 1_000_000_000, seed=9)
+    client.publish(stamps[:30], acc[:30], gyro[:30])
+    h.spin_until(lambda: len(client.out.npts) >= 30, 30.0, "answers while npts/state has no subscriber")
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    client.subs[2] = node.create_subscription(JointState, f"{client.ns}/{topics.NPTS_STATE}", client._keyed(client.out.state),
+                                              QoSProfile(depth=4000, reliability=ReliabilityPolicy.RELIABLE))
+    client.wait_connected()
+    client.publish(stamps[30:], acc[30:], gyro[30:])
+    h.spin_until(lambda: len(client.out.state) >= 30, 30.0, "npts/state for the new subscriber")
+    assert sorted(client.out.state) == [int(s) for s in stamps[30:]]
+    assert sorted(client.out.npts) == [int(s) for s in stamps]
+
+
 @pytest.fixture(scope="module")
 def params_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("params") / "custom.yaml"
@@ -535,6 +600,7 @@ def test_late_samples_are_dropped_and_counted_but_a_pause_is_not_lag(harness: Ha
     """In this process, callbacks called directly: arrivals falling ever further behind their
     stamps (1 ms stamps, 4 ms apart) are dropped past max_lag_s; after an idle second they are not."""
     from rclpy.parameter import Parameter
+    from rclpy.serialization import serialize_message
     from sensor_msgs.msg import Imu
 
     from npts_roll.node import RollNode
@@ -549,7 +615,7 @@ def test_late_samples_are_dropped_and_counted_but_a_pause_is_not_lag(harness: Ha
             for i in range(first, first + count):
                 s = T0_NS + i * 1_000_000
                 msg.header.stamp.sec, msg.header.stamp.nanosec = s // 1_000_000_000, s % 1_000_000_000
-                node._on_sample(msg)
+                node._on_raw(serialize_message(msg))
                 time.sleep(spacing_s)
 
         feed(0, 20, 0.004)  # lag grows >= 3 ms a sample: past 20 ms after at most 7 samples
@@ -564,6 +630,7 @@ def test_late_samples_are_dropped_and_counted_but_a_pause_is_not_lag(harness: Ha
 
 def test_samples_missing_between_stamps_are_counted_through_stamp_jitter(harness: Harness) -> None:
     """Host-stamped IMUs jitter: one long interval then a short one is no loss, a hole is."""
+    from rclpy.serialization import serialize_message
     from sensor_msgs.msg import Imu
 
     from npts_roll.node import RollNode
@@ -577,7 +644,7 @@ def test_samples_missing_between_stamps_are_counted_through_stamp_jitter(harness
         for i in index:
             s = T0_NS + i * 1_000_000 + int(rng.uniform(-400_000, 400_000))  # +-0.4 ms on 1 ms
             msg.header.stamp.sec, msg.header.stamp.nanosec = s // 1_000_000_000, s % 1_000_000_000
-            node._on_sample(msg)
+            node._on_raw(serialize_message(msg))
             if i == 50:
                 node._on_diag_timer()  # learns the nominal interval; the run carries over
         node._on_diag_timer()
@@ -590,5 +657,8 @@ def test_samples_missing_between_stamps_are_counted_through_stamp_jitter(harness
 def test_sigint_exits_cleanly_with_a_final_report(roll_node: NodeProcess, client: Client) -> None:
     code = roll_node.stop(signal.SIGINT)
     assert code == 0, roll_node.output
-    assert f"npts_roll roll_node stopped: received {N1 + 300}, answered {N1 + 300 - len(NAN_AT)}" in roll_node.output
+    # Every message the tests above sent: 1024 + 300 + 1200 samples, 40 + 2 bad messages, 60 samples.
+    received, answered = N1 + 300 + 1200 + 42 + 60, N1 + 300 - len(NAN_AT) + 1200 + 40 + 60
+    assert f"npts_roll roll_node stopped: received {received}, answered {answered}, rejected nonfinite 3, undecodable 2," \
+        in roll_node.output
     assert "Traceback" not in roll_node.output

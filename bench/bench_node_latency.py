@@ -1,10 +1,17 @@
 """End-to-end latency of roll_node against a bare rclpy relay, measured side by side in one run.
 
 Three processes per measurement, as in a vehicle: a paced floor IMU publisher (stamps are the
-wall clock at publish), the target (``roll_node`` or a relay: Imu in -> AccelStamped out with no
-work, the same QoS), and this process, which subscribes to ``patient/accel`` and takes
-``receive wall clock - stamp`` per message. The relay is the floor of what rclpy and Fast DDS cost
-on this machine; the ratio says what the model adds.
+wall clock at publish), the target, and this process, which subscribes to ``patient/accel`` and
+takes ``receive wall clock - stamp`` per message. The targets, all with the same QoS:
+
+* ``relay``: the bare rclpy relay, written as rclpy's examples write a node (typed messages, a
+  subscription callback, ``rclpy.spin``): Imu in -> AccelStamped out with no work;
+* ``raw_relay``: the same relay the way roll_node's IMU thread works (its own wait set, raw CDR
+  in and out), still with no work: the floor of Python on rclpy and Fast DDS on this machine;
+* ``node``: ``roll_node`` with its default parameters.
+
+The publisher and this process take and publish raw CDR from their own wait sets too, so that
+the measuring processes' share of the two cores stays small and the same for every target.
 
 Targets: node p50 at most twice the relay's, p99 under 2 ms, no drops at 1 kHz, node CPU under
 25 % of one core at 1 kHz (utime + stime from /proc/<pid>/stat over the measurement window).
@@ -42,8 +49,44 @@ STAMP = struct.Struct("<iI")
 # --- roles run as subprocesses -------------------------------------------------------------------
 
 
+def _imu_template(frame_id: str) -> tuple[bytearray, int]:
+    """A serialized Imu and the offset of its 37 float64 fields (orientation first)."""
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import Imu
+
+    msg = Imu()
+    msg.header.frame_id = frame_id
+    msg.orientation_covariance[0] = -1.0
+    slen = len(frame_id.encode()) + 1
+    return bytearray(serialize_message(msg)), 4 + ((12 + slen + 7) & ~7)  # CDR: aligned after the header
+
+
+class _Waiter:
+    """Waits on a few subscriptions with one wait set, as rclpy's own ``wait_for_message`` does.
+
+    The measuring processes use it instead of an executor, so that their own share of the two
+    cores stays small and the same for every target.
+    """
+
+    def __init__(self, context: Any, subs: list[Any]) -> None:
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+        self.subs = subs
+        self.wait_set = _rclpy.WaitSet(len(subs), 0, 0, 0, 0, 0, context.handle)
+
+    def wait(self, timeout_s: float) -> None:
+        ws = self.wait_set
+        ws.clear_entities()
+        for sub in self.subs:
+            ws.add_subscription(sub.handle)
+        ws.wait(int(timeout_s * 1e9))
+
+
 def run_publisher(namespace: str, rate_hz: float, seconds: float, wait_s: float) -> None:
-    """Publish Imu on <namespace>/floor/imu at rate_hz, stamped with the wall clock at publish."""
+    """Publish Imu on <namespace>/floor/imu at rate_hz, stamped with the wall clock at publish.
+
+    Serialized once; per sample only the stamp and three values are written into the bytes.
+    """
     import rclpy
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import Imu
@@ -55,9 +98,9 @@ def run_publisher(namespace: str, rate_hz: float, seconds: float, wait_s: float)
     while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
         time.sleep(0.05)
     time.sleep(0.5)  # let the match settle on both sides
-    msg = Imu()
-    msg.header.frame_id = "floor_imu"
-    msg.orientation_covariance[0] = -1.0
+    raw, f64_at = _imu_template("floor_imu")
+    gyro_x_at, accel_y_at = f64_at + 13 * 8, f64_at + 26 * 8
+    one, two = struct.Struct("<d"), struct.Struct("<2d")
     period = 1.0 / rate_hz
     n_total = round(rate_hz * seconds)
     start = time.perf_counter()
@@ -67,14 +110,12 @@ def run_publisher(namespace: str, rate_hz: float, seconds: float, wait_s: float)
         delay = target - time.perf_counter()
         if delay > 0:
             time.sleep(delay)  # behind schedule: publish at once, the average rate is kept
-        now = time.time_ns()
-        msg.header.stamp.sec = now // 1_000_000_000
-        msg.header.stamp.nanosec = now % 1_000_000_000
         phase = 2.0 * math.pi * 9.0 * i * period
-        msg.linear_acceleration.z = 9.81 + 0.5 * math.sin(phase)
-        msg.linear_acceleration.y = 0.2 * math.cos(phase)
-        msg.angular_velocity.x = 0.05 * math.sin(0.5 * phase)
-        pub.publish(msg)
+        one.pack_into(raw, gyro_x_at, 0.05 * math.sin(0.5 * phase))
+        two.pack_into(raw, accel_y_at, 0.2 * math.cos(phase), 9.81 + 0.5 * math.sin(phase))
+        now = time.time_ns()
+        STAMP.pack_into(raw, 4, now // 1_000_000_000, now % 1_000_000_000)
+        pub.publish(bytes(raw))
         sent += 1
     elapsed = time.perf_counter() - start
     print(f"SENT {sent} {elapsed:.6f}", flush=True)
@@ -83,21 +124,31 @@ def run_publisher(namespace: str, rate_hz: float, seconds: float, wait_s: float)
     rclpy.try_shutdown()
 
 
+def _relay_qos() -> tuple[Any, Any]:
+    from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+
+    out = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    sub = QoSProfile(depth=50, reliability=qos_profile_sensor_data.reliability,
+                     durability=qos_profile_sensor_data.durability, history=qos_profile_sensor_data.history)
+    return sub, out
+
+
 def run_relay(namespace: str) -> None:
-    """The bare relay: Imu in (sensor-data QoS, depth 50) -> AccelStamped out (reliable, 100)."""
+    """The bare rclpy relay: Imu in (sensor-data QoS, depth 50) -> AccelStamped out (reliable, 100).
+
+    Written as rclpy's examples write a node: typed messages, a callback, ``rclpy.spin``.
+    """
     import rclpy
     from geometry_msgs.msg import AccelStamped
     from rclpy.executors import ExternalShutdownException
-    from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
     from sensor_msgs.msg import Imu
 
     rclpy.init()
     node = rclpy.create_node("bench_relay", namespace=namespace)
     out = AccelStamped()
     out.header.frame_id = "patient"
-    pub = node.create_publisher(AccelStamped, "patient/accel", QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
-    sub_qos = QoSProfile(depth=50, reliability=qos_profile_sensor_data.reliability,
-                         durability=qos_profile_sensor_data.durability, history=qos_profile_sensor_data.history)
+    sub_qos, out_qos = _relay_qos()
+    pub = node.create_publisher(AccelStamped, "patient/accel", out_qos)
 
     def relay(msg: Imu) -> None:
         out.header.stamp = msg.header.stamp
@@ -114,6 +165,43 @@ def run_relay(namespace: str) -> None:
         node.destroy_node()
         rclpy.try_shutdown()
 
+
+def run_raw_relay(namespace: str) -> None:
+    """The floor of Python on rclpy: raw CDR in, the stamp copied into a raw AccelStamped, out.
+
+    Waits on its one subscription with a wait set of its own, as roll_node's IMU thread does,
+    and does no other work: what roll_node costs above this is the model and its messages.
+    """
+    import rclpy
+    from geometry_msgs.msg import AccelStamped
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import Imu
+
+    rclpy.init()
+    node = rclpy.create_node("bench_raw_relay", namespace=namespace)
+    template = AccelStamped()
+    template.header.frame_id = "patient"
+    out = bytearray(serialize_message(template))
+    sub_qos, out_qos = _relay_qos()
+    pub = node.create_publisher(AccelStamped, "patient/accel", out_qos)
+    sub = node.create_subscription(Imu, "floor/imu", lambda _raw: None, sub_qos, raw=True)
+    waiter = _Waiter(node.context, [sub])
+    take = sub.handle.take_message
+    node.get_logger().info("bench raw relay ready")
+    try:
+        while rclpy.ok():
+            waiter.wait(0.1)
+            while (taken := take(Imu, True)) is not None:
+                out[4:12] = taken[0][4:12]  # the stamp: int32 sec, uint32 nanosec after the header
+                pub.publish(bytes(out))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+RELAYS = {"relay": run_relay, "raw_relay": run_raw_relay}
 
 # --- orchestration -------------------------------------------------------------------------------
 
@@ -175,21 +263,24 @@ class Result:
 
 
 class Listener:
-    """This process: patient/accel latencies and the node's latest diagnostics."""
+    """This process: patient/accel latencies and the node's latest diagnostics.
+
+    One wait set on the two subscriptions, taken in a loop (raw CDR for patient/accel, not
+    deserialized), to keep the measuring process's own share of the machine small.
+    """
 
     def __init__(self) -> None:
         import rclpy
-        from rclpy.executors import SingleThreadedExecutor
 
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
         self.node = rclpy.create_node("bench_listener", context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
         self.latencies: list[int] = []
         self.diag: dict[str, str] = {}
         self.diag_active: dict[str, str] = {}
         self._subs: list[Any] = []
+        self._waiter: _Waiter | None = None
+        self._diag_name = ""
 
     def watch(self, namespace: str) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
@@ -201,45 +292,45 @@ class Listener:
         self.latencies = []
         self.diag = {}
         self.diag_active = {}
+        self._diag_name = f"{namespace.strip('/')}/roll_node: pipeline"
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        self._subs = [self.node.create_subscription(AccelStamped, f"{namespace}/patient/accel", lambda _m: None, qos, raw=True),
+                      self.node.create_subscription(DiagnosticArray, "/diagnostics", lambda _m: None, 10)]
+        self._waiter = _Waiter(self.context, self._subs)
 
-        def on_accel(raw: bytes) -> None:
-            # Raw CDR, not deserialized, and the queue drained per callback, to keep the measuring
-            # process's own share small: the stamp is the first field after the 4-byte
-            # encapsulation header (int32 sec, uint32 nanosec, little endian).
-            while raw is not None:
-                now = time.time_ns()
-                sec, nanosec = STAMP.unpack_from(raw, 4)
-                self.latencies.append(now - (sec * 1_000_000_000 + nanosec))
-                taken = self._subs[0].handle.take_message(AccelStamped, True)
-                raw = taken[0] if taken is not None else None
+    def spin_once(self, timeout_s: float) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import AccelStamped
 
-        name = f"{namespace.strip('/')}/roll_node: pipeline"
-
-        def on_diag(msg: DiagnosticArray) -> None:
-            for s in msg.status:
-                if s.name == name:
-                    self.diag = {kv.key: kv.value for kv in s.values}
+        assert self._waiter is not None
+        self._waiter.wait(timeout_s)
+        accel, diag = self._subs
+        while (taken := accel.handle.take_message(AccelStamped, True)) is not None:
+            now = time.time_ns()
+            # The stamp is the first field after the 4-byte encapsulation header.
+            sec, nanosec = STAMP.unpack_from(taken[0], 4)
+            self.latencies.append(now - (sec * 1_000_000_000 + nanosec))
+        while (taken := diag.handle.take_message(DiagnosticArray, False)) is not None:
+            for status in taken[0].status:
+                if status.name == self._diag_name:
+                    self.diag = {kv.key: kv.value for kv in status.values}
                     if float(self.diag.get("input_rate_hz", "0")) > 0.0:
                         self.diag_active = self.diag
 
-        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-        self._subs = [self.node.create_subscription(AccelStamped, f"{namespace}/patient/accel", on_accel, qos, raw=True),
-                      self.node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)]
-
     def spin_while(self, proc: Proc) -> None:
         while proc.proc.poll() is None:
-            self.executor.spin_once(timeout_sec=0.01)
+            self.spin_once(0.01)
 
     def spin_for(self, seconds: float) -> None:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.01)
+            self.spin_once(0.01)
 
-    def wait_publisher(self, namespace: str, timeout_s: float = 60.0) -> None:
+    def wait_publisher(self, timeout_s: float = 60.0) -> None:
         sub = self._subs[0]
         end = time.monotonic() + timeout_s
         while sub.get_publisher_count() < 1 and time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.05)
+            time.sleep(0.05)
 
     def close(self) -> None:
         import rclpy
@@ -257,9 +348,9 @@ def percentile(values: list[int], q: float) -> float:
 
 def measure(listener: Listener, target: str, rate_hz: float, seconds: float, node_args: list[str]) -> Result:
     namespace = f"/bench_{target}"
-    if target == "relay":
-        cmd = [sys.executable, __file__, "--role", "relay", "--namespace", namespace]
-        ready = "bench relay ready"
+    if target in RELAYS:
+        cmd = [sys.executable, __file__, "--role", target, "--namespace", namespace]
+        ready = f"bench {target.replace('_', ' ')} ready"
     else:
         cmd = [sys.executable, "-m", "npts_roll.node", "--ros-args", "-r", f"__ns:={namespace}", *node_args]
         ready = "npts_roll roll_node ready"
@@ -267,12 +358,12 @@ def measure(listener: Listener, target: str, rate_hz: float, seconds: float, nod
     target_proc = Proc(cmd)
     try:
         target_proc.wait_for(ready)
-        listener.wait_publisher(namespace)
+        listener.wait_publisher()
         pub = Proc([sys.executable, __file__, "--role", "publisher", "--namespace", namespace,
                     "--rate", str(rate_hz), "--seconds", str(seconds)])
         # CPU over the publishing window only: from the first sample to the last.
         while not listener.latencies and pub.proc.poll() is None:
-            listener.executor.spin_once(timeout_sec=0.001)
+            listener.spin_once(0.001)
         cpu0, t0 = cpu_seconds(target_proc.proc.pid), time.monotonic()
         listener.spin_while(pub)
         cpu1, t1 = cpu_seconds(target_proc.proc.pid), time.monotonic()
@@ -289,7 +380,7 @@ def measure(listener: Listener, target: str, rate_hz: float, seconds: float, nod
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--role", choices=["bench", "publisher", "relay"], default="bench")
+    parser.add_argument("--role", choices=["bench", "publisher", *RELAYS], default="bench")
     parser.add_argument("--namespace", default="/bench")
     parser.add_argument("--rate", type=float, default=1000.0)
     parser.add_argument("--rates", type=float, nargs="+", default=[1000.0, 5000.0])
@@ -299,26 +390,26 @@ def main() -> int:
     if args.role == "publisher":
         run_publisher(args.namespace, args.rate, args.seconds, args.wait)
         return 0
-    if args.role == "relay":
-        run_relay(args.namespace)
+    if args.role in RELAYS:
+        RELAYS[args.role](args.namespace)
         return 0
 
     listener = Listener()
     results: list[Result] = []
     try:
         for rate in args.rates:
-            for target in ("relay", "node"):
+            for target in (*RELAYS, "node"):
                 print(f"... {target} at {rate:g} Hz for {args.seconds:g} s", flush=True)
                 results.append(measure(listener, target, rate, args.seconds, []))
     finally:
         listener.close()
 
     print()
-    print(f"{'target':<7} {'rate_hz':>8} {'sent':>7} {'recv':>7} {'drops':>6} {'p50_us':>8} {'p99_us':>8} "
+    print(f"{'target':<9} {'rate_hz':>8} {'sent':>7} {'recv':>7} {'drops':>6} {'p50_us':>8} {'p99_us':>8} "
           f"{'max_us':>9} {'cpu_%':>6} {'lag_drop':>8} {'proc_mean_us':>12} {'proc_max_us':>11}")
     for r in results:
         d, a = r.diag, r.diag_active
-        print(f"{r.target:<7} {r.rate_hz:>8.0f} {r.sent:>7} {r.received:>7} {r.sent - r.received:>6} {r.p50_us:>8.0f} "
+        print(f"{r.target:<9} {r.rate_hz:>8.0f} {r.sent:>7} {r.received:>7} {r.sent - r.received:>6} {r.p50_us:>8.0f} "
               f"{r.p99_us:>8.0f} {r.max_us:>9.0f} {r.cpu_pct:>6.1f} {d.get('dropped.lag', '-'):>8} "
               f"{a.get('processing_mean_us', '-'):>12} {a.get('processing_max_us', '-'):>11}")
     print()
@@ -327,6 +418,9 @@ def main() -> int:
     for rate in args.rates:
         relay, node = by[("relay", rate)], by[("node", rate)]
         ratio = node.p50_us / relay.p50_us
+        raw = by[("raw_relay", rate)]
+        print(f"  {rate:>6.0f} Hz  info  p50 node/raw_relay {node.p50_us / raw.p50_us:.2f}, "
+              f"cpu node/raw_relay {node.cpu_pct / max(raw.cpu_pct, 1e-9):.2f}")
         checks = [(f"p50 node/relay {ratio:.2f} <= 2", ratio <= 2.0), (f"p99 {node.p99_us:.0f} us < 2000", node.p99_us < 2000)]
         if rate == 1000.0:
             checks += [(f"drops {node.sent - node.received} == 0", node.sent == node.received),

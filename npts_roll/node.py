@@ -340,6 +340,8 @@ _REARM_NS = 200_000_000
 _BURST_MAX = 64
 #: How long the IMU thread waits before looking at its stop flag again [ns].
 _PUMP_WAIT_NS = 100_000_000
+#: Python's thread switch interval in the roll_node process [s] (the default is 5 ms).
+_GIL_SWITCH_S = 0.0005
 #: Rows kept for the spectra; the executor is asked to take them when _FLUSH_AT are waiting.
 _ROWS_CAP = 65536
 _FLUSH_AT = 8192
@@ -962,6 +964,9 @@ def _time_msg(stamp_ns: int) -> TimeMsg:
 
 def main(args: list[str] | None = None) -> int:
     """``ros2 run npts_roll roll_node [--ros-args ...]``; 0 on a clean shutdown (SIGINT, SIGTERM)."""
+    # The IMU thread and the executor's timers share the GIL; by default a thread waiting for it
+    # waits up to 5 ms for the other to reach a switch point, longer than a 1 kHz sample interval.
+    sys.setswitchinterval(_GIL_SWITCH_S)
     rclpy.init(args=args)
     node: RollNode | None = None
     code = 0

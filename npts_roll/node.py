@@ -17,7 +17,7 @@ spins the node: parameters, the spectra/metrics timer (``psd_rate_hz``), the 1 H
 timer, the monitor. One lock, held by the IMU thread per burst of samples and by the executor
 while it swaps the pipeline or reads the counters, makes a change land between two samples.
 A per-sample topic nobody subscribes to is neither encoded nor published (its publisher's
-"matched" event, handled in the IMU thread, says when a subscriber comes or goes).
+"matched" event, looked at by the IMU thread every 20 ms, says when a subscriber comes or goes).
 
 Both timers run on the steady clock, so they tick with ``use_sim_time`` and no ``/clock`` as
 well. Nothing blocks and no backlog can grow without bound: the input queue is KEEP_LAST
@@ -340,6 +340,8 @@ _REARM_NS = 200_000_000
 _BURST_MAX = 64
 #: How long the IMU thread waits before looking at its stop flag again [ns].
 _PUMP_WAIT_NS = 100_000_000
+#: How often the IMU thread looks at the IMU group's events while samples stream [ns].
+_EVENTS_PERIOD_NS = 20_000_000
 #: Python's thread switch interval in the roll_node process [s] (the default is 5 ms).
 _GIL_SWITCH_S = 0.0005
 #: Rows kept for the spectra; the executor is asked to take them when _FLUSH_AT are waiting.
@@ -412,7 +414,6 @@ class _ImuThread:
         self._stopping = False
         self._wake = GuardCondition(None, None, context=node.context)
         self.error: BaseException | None = None
-        self.wakes = 0
         self._thread = threading.Thread(target=self._run, name="npts_roll_imu", daemon=True)
 
     def start(self) -> None:
@@ -438,20 +439,30 @@ class _ImuThread:
             return
         try:
             with contextlib.ExitStack() as held:  # in use: not destroyed under the thread
-                for entity in (handle, sub.handle, self._wake.handle, *events):
+                pubs = (node._npts_pub.handle, node._patient_pub.handle, node._state_pub.handle)
+                for entity in (handle, sub.handle, self._wake.handle, *pubs, *events):
                     held.enter_context(entity)
+                node._publish_raw = tuple(p.publish_raw for p in pubs)
                 wait_set = _rclpy.WaitSet(1, 1, 0, 0, 0, len(events), handle)
+                next_events_ns = 0
                 while not self._stopping and context.ok():
                     wait_set.clear_entities()
                     wait_set.add_subscription(sub.handle)
                     wait_set.add_guard_condition(self._wake.handle)
-                    for event in events:
-                        event.add_to_wait_set(wait_set)
+                    # The events (a subscriber matched or gone, a message lost) are latched by the
+                    # middleware and nothing waits for them: looked at every _EVENTS_PERIOD_NS, not
+                    # at every sample, they cost a few Python calls 50 times a second, not 1000.
+                    now_ns = time.monotonic_ns()
+                    with_events = now_ns >= next_events_ns
+                    if with_events:
+                        next_events_ns = now_ns + _EVENTS_PERIOD_NS
+                        for event in events:
+                            event.add_to_wait_set(wait_set)
                     wait_set.wait(_PUMP_WAIT_NS)
-                    self.wakes += 1
-                    for event in events:
-                        if event.is_ready(wait_set) and (info := event.take_data()):
-                            event.callback(info)
+                    if with_events:
+                        for event in events:
+                            if event.is_ready(wait_set) and (info := event.take_data()):
+                                event.callback(info)
                     while not self._stopping and node._take_burst():
                         pass
         except Exception as exc:
@@ -543,8 +554,8 @@ class RollNode(Node):
         out_qos = _to_qos(s.output_qos)
         low_qos = _to_qos(topics.low_rate_qos(s.output_qos))
         # The three per-sample topics belong to the IMU thread, their "matched" events too: a topic
-        # nobody subscribes to is neither encoded nor published. Publishing only ever reaches the
-        # subscribers the writer has matched, so skipping at a count of zero loses nothing.
+        # nobody subscribes to is neither encoded nor published, and a new subscriber gets the
+        # samples from at most _EVENTS_PERIOD_NS after its match on.
         self._imu_group = _ImuThreadGroup()
         self._live = [False, False, False]
         self._npts_pub, self._patient_pub, self._state_pub = (
@@ -553,6 +564,10 @@ class RollNode(Node):
                                                    (JointState, topics.NPTS_STATE))))
         for i, pub in enumerate((self._npts_pub, self._patient_pub, self._state_pub)):
             self._live[i] = pub.get_subscription_count() > 0
+        # Publishing without rclpy's per-call handle guard: the IMU thread holds the handles in
+        # use while it runs (this is the public publish, for samples answered outside it).
+        self._publish_raw: tuple[Callable[[bytes], None], ...] = tuple(
+            p.publish for p in (self._npts_pub, self._patient_pub, self._state_pub))
         self._psd_pubs = {key: self._publisher(Float64MultiArray, topic, low_qos) for key, topic in topics.PSD_TOPICS.items()}
         self._metrics_pub = self._publisher(JointState, topics.VIBRATION_PATIENT, low_qos)
         self._diag_pub = self._publisher(DiagnosticArray, topics.DIAGNOSTICS, _to_qos(topics.DIAGNOSTICS_QOS))
@@ -752,13 +767,13 @@ class RollNode(Node):
             (c0, s0), (c1, s1), (c2, s2), (c3, s3), (c4, s4) = self._out_cols
             sc = self._state_cols
             npts_live, patient_live, state_live = self._live
+            npts_out, patient_out, state_out = self._publish_raw
             if npts_live:
-                self._npts_pub.publish(self._npts_tpl.encode(stamp_ns, (0.0, s0 * r[c0], s1 * r[c1], s2 * r[c2], 0.0, 0.0)))
+                npts_out(self._npts_tpl.encode(stamp_ns, (0.0, s0 * r[c0], s1 * r[c1], s2 * r[c2], 0.0, 0.0)))
             if patient_live:
-                self._patient_pub.publish(self._patient_tpl.encode(stamp_ns, (0.0, s3 * r[c3], s4 * r[c4], 0.0, 0.0, 0.0)))
+                patient_out(self._patient_tpl.encode(stamp_ns, (0.0, s3 * r[c3], s4 * r[c4], 0.0, 0.0, 0.0)))
             if state_live:
-                self._state_pub.publish(self._state_tpl.encode(stamp_ns, (r[sc[0]], r[sc[1]], r[sc[2]]),
-                                                               (r[sc[3]], r[sc[4]], r[sc[5]])))
+                state_out(self._state_tpl.encode(stamp_ns, (r[sc[0]], r[sc[1]], r[sc[2]]), (r[sc[3]], r[sc[4]], r[sc[5]])))
             # Queue the row for the spectra and metrics.
             n = self._n_buf
             if n < self._cap:

@@ -386,6 +386,8 @@ def main() -> int:
     parser.add_argument("--rates", type=float, nargs="+", default=[1000.0, 5000.0])
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--wait", type=float, default=30.0)
+    parser.add_argument("--targets", nargs="+", choices=[*RELAYS, "node"], default=[*RELAYS, "node"],
+                        help="what to measure (the checks need relay and node)")
     args = parser.parse_args()
     if args.role == "publisher":
         run_publisher(args.namespace, args.rate, args.seconds, args.wait)
@@ -398,7 +400,7 @@ def main() -> int:
     results: list[Result] = []
     try:
         for rate in args.rates:
-            for target in (*RELAYS, "node"):
+            for target in args.targets:
                 print(f"... {target} at {rate:g} Hz for {args.seconds:g} s", flush=True)
                 results.append(measure(listener, target, rate, args.seconds, []))
     finally:
@@ -416,11 +418,14 @@ def main() -> int:
     by = {(r.target, r.rate_hz): r for r in results}
     ok = True
     for rate in args.rates:
+        if ("relay", rate) not in by or ("node", rate) not in by:
+            continue
         relay, node = by[("relay", rate)], by[("node", rate)]
         ratio = node.p50_us / relay.p50_us
-        raw = by[("raw_relay", rate)]
-        print(f"  {rate:>6.0f} Hz  info  p50 node/raw_relay {node.p50_us / raw.p50_us:.2f}, "
-              f"cpu node/raw_relay {node.cpu_pct / max(raw.cpu_pct, 1e-9):.2f}")
+        if ("raw_relay", rate) in by:
+            raw = by[("raw_relay", rate)]
+            print(f"  {rate:>6.0f} Hz  info  p50 node/raw_relay {node.p50_us / raw.p50_us:.2f}, "
+                  f"cpu node/raw_relay {node.cpu_pct / max(raw.cpu_pct, 1e-9):.2f}")
         checks = [(f"p50 node/relay {ratio:.2f} <= 2", ratio <= 2.0), (f"p99 {node.p99_us:.0f} us < 2000", node.p99_us < 2000)]
         if rate == 1000.0:
             checks += [(f"drops {node.sent - node.received} == 0", node.sent == node.received),

@@ -44,19 +44,19 @@ def main() -> int:
     rows: list[tuple[float, float, float, int, int, dict[str, str]]] = []
     try:
         node.wait_for("npts_roll roll_node ready")
-        listener.wait_publisher(namespace)
+        listener.wait_publisher()
         pid = node.proc.pid
         pub = Proc([sys.executable, str(BENCH), "--role", "publisher", "--namespace", namespace,
                     "--rate", str(args.rate), "--seconds", str(seconds)])
         while not listener.latencies and pub.proc.poll() is None:
-            listener.executor.spin_once(timeout_sec=0.01)
+            listener.spin_once(0.01)
         start = time.monotonic()
         cpu_prev, t_prev = cpu_seconds(pid), start
         print(f"{'t_s':>7} {'rss_mb':>7} {'cpu_%':>6} {'answers':>9} {'expected':>9} {'received':>9} "
               f"{'lag_drop':>8} {'mw_lost':>7} {'missed':>7} {'p99_lag_ms':>10} {'proc_us':>8} {'keeps_up':>8}", flush=True)
         next_row = start + args.every
         while pub.proc.poll() is None:
-            listener.executor.spin_once(timeout_sec=0.01)
+            listener.spin_once(0.01)
             now = time.monotonic()
             if now >= next_row:
                 next_row += args.every

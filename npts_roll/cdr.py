@@ -60,8 +60,11 @@ _REASONS: Final = {
     7: "message is shorter than an Imu with this frame_id (truncated)",
     8: "message is longer than an Imu with this frame_id (wrong type or corrupt)",
     9: "frame_id is not valid UTF-8",
+    10: "stamp nanosec of 1e9 or more carries past the int32 seconds of builtin_interfaces/Time",
 }
 _STATUS_BAD_UTF8: Final = 9
+#: The largest stamp an answer can carry: int32 seconds, nanoseconds below 1e9.
+_MAX_STAMP_NS: Final = (2**31 - 1) * _NS_PER_S + _NS_PER_S - 1
 
 
 @lru_cache(maxsize=1)
@@ -250,6 +253,9 @@ def _imu_kernel(
             sec -= 2**32
         nsec = np.int64(buf[b + 4]) | (np.int64(buf[b + 5]) << 8) | (np.int64(buf[b + 6]) << 16) | (np.int64(buf[b + 7]) << 24)
         stamp_ns[i] = sec * 1_000_000_000 + nsec
+        if stamp_ns[i] > _MAX_STAMP_NS:
+            status[i] = 10
+            continue
         q += b
         o0[i, :] = buf[q : q + 32]
         q += 32
@@ -735,12 +741,15 @@ def decode_imu_message(raw: bytes | bytearray | memoryview) -> ImuSample | str:
         return _REASONS[7]
     if body > q + 8 * _IMU_N_F64 + 3:
         return _REASONS[8]
+    stamp_ns = sec * _NS_PER_S + nsec
+    if stamp_ns > _MAX_STAMP_NS:
+        return _REASONS[10]
     try:
         frame = bytes(raw[16 : 16 + slen - 1]).decode()
     except UnicodeDecodeError:
         return _REASONS[_STATUS_BAD_UTF8]
     v = _IMU_USED_LE.unpack_from(raw, 4 + q)
-    return ImuSample(sec * _NS_PER_S + nsec, frame, v[0:4], v[4], v[5:8], v[8:11])
+    return ImuSample(stamp_ns, frame, v[0:4], v[4], v[5:8], v[8:11])
 
 
 class StampedTemplate:

@@ -58,7 +58,7 @@ import re
 import sys
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -340,13 +340,15 @@ _REARM_NS = 200_000_000
 _BURST_MAX = 64
 #: How long the IMU thread waits before looking at its stop flag again [ns].
 _PUMP_WAIT_NS = 100_000_000
+#: How long a full burst of the IMU thread steps aside for a waiting executor callback [s].
+_YIELD_S = 0.0002
 #: How often the IMU thread looks at the IMU group's events while samples stream [ns].
 _EVENTS_PERIOD_NS = 20_000_000
 #: Python's thread switch interval in the roll_node process [s] (the default is 5 ms).
 _GIL_SWITCH_S = 0.0005
-#: Rows kept for the spectra; the executor is asked to take them when _FLUSH_AT are waiting.
+#: Rows kept for the spectra; the executor takes them every _FLUSH_PERIOD_S (13 s of 5 kHz fit).
 _ROWS_CAP = 65536
-_FLUSH_AT = 8192
+_FLUSH_PERIOD_S = 0.5
 #: Stamp intervals kept per diagnostics period to estimate the nominal one.
 _N_INTERVALS = 256
 _REBUILD_NAMES = ("dt_s", "integrator_scheme")
@@ -482,6 +484,7 @@ class _Period:
     lag_drops: int = 0
     answered: int = 0
     undecodable: int = 0
+    failed: int = 0
     first_stamp_ns: int = 0
     last_stamp_ns: int = 0
 
@@ -494,6 +497,7 @@ class RollNode(Node):
         # Held by the IMU thread for each burst of samples and by the executor's callbacks while
         # they read or replace what the samples use, so a change lands between two samples.
         self._lock = threading.Lock()
+        self._lock_wanted = 0
         self._specs = {s.name: s for s in parameter_specs()}
         self._values: dict[str, Any] = {name: s.default for name, s in self._specs.items()}
         self._declaring = True
@@ -516,9 +520,10 @@ class RollNode(Node):
         self._new_monitor()
 
         # Block of answered rows waiting for the monitor (taken by the spectra timer, or by the
-        # executor when the IMU thread triggers _flush_gc; rows past the cap are counted, not kept).
+        # executor's flush timer; rows past the cap are counted, not kept).
         self._cap = _ROWS_CAP
         self.spectra_skipped = 0
+        self._prev_skipped = 0
         self._buf_stamp = np.zeros(self._cap, dtype=np.int64)
         self._buf_status = np.zeros(self._cap, dtype=np.int8)
         self._buf_rows = np.zeros((self._cap, N_COLS))
@@ -531,6 +536,8 @@ class RollNode(Node):
         self.received = 0
         self.undecodable = 0
         self.last_undecodable = ""
+        self.failed = 0  # samples whose processing raised (a bug): counted, logged, the thread goes on
+        self.last_failure = ""
         self.lag_drops = 0
         self.middleware_lost = 0
         self.missed_by_stamp = 0
@@ -558,12 +565,19 @@ class RollNode(Node):
         # samples from at most _EVENTS_PERIOD_NS after its match on.
         self._imu_group = _ImuThreadGroup()
         self._live = [False, False, False]
-        self._npts_pub, self._patient_pub, self._state_pub = (
-            self._publisher(msg_type, topic, out_qos, matched=self._matched_callback(i))
-            for i, (msg_type, topic) in enumerate(((AccelStamped, topics.NPTS_ACCEL), (AccelStamped, topics.PATIENT_ACCEL),
-                                                   (JointState, topics.NPTS_STATE))))
-        for i, pub in enumerate((self._npts_pub, self._patient_pub, self._state_pub)):
-            self._live[i] = pub.get_subscription_count() > 0
+        per_sample = ((AccelStamped, topics.NPTS_ACCEL), (AccelStamped, topics.PATIENT_ACCEL), (JointState, topics.NPTS_STATE))
+        try:
+            self._npts_pub, self._patient_pub, self._state_pub = (
+                self._publisher(msg_type, topic, out_qos, matched=self._matched_callback(i))
+                for i, (msg_type, topic) in enumerate(per_sample))
+            for i, pub in enumerate((self._npts_pub, self._patient_pub, self._state_pub)):
+                self._live[i] = pub.get_subscription_count() > 0
+        except UnsupportedEventTypeError:  # pragma: no cover - an rmw without matched events: always publish
+            self._npts_pub, self._patient_pub, self._state_pub = (
+                self.create_publisher(msg_type, topic, out_qos, callback_group=self._imu_group,
+                                      event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
+                for msg_type, topic in per_sample)
+            self._live = [True, True, True]
         # Publishing without rclpy's per-call handle guard: the IMU thread holds the handles in
         # use while it runs (this is the public publish, for samples answered outside it).
         self._publish_raw: tuple[Callable[[bytes], None], ...] = tuple(
@@ -583,11 +597,12 @@ class RollNode(Node):
                                                      callback_group=group, event_callbacks=events)
         except UnsupportedEventTypeError:  # pragma: no cover - rmw without message-lost events
             self._imu_sub = self.create_subscription(Imu, topics.IMU, self._on_imu, imu_qos, raw=True, callback_group=group)
-        self._flush_gc = self.create_guard_condition(self._flush)
 
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._psd_timer = self.create_timer(1.0 / s.psd_rate_hz, self._on_psd_timer, clock=self._steady)
         self._diag_timer = self.create_timer(topics.DIAGNOSTICS_PERIOD_S, self._on_diag_timer, clock=self._steady)
+        # A timer, not a guard condition the IMU thread triggers: every rclpy executor runs timers.
+        self._flush_timer = self.create_timer(_FLUSH_PERIOD_S, self._flush, clock=self._steady)
         self.get_logger().info(
             f"npts_roll roll_node ready: {self.resolve_topic_name(topics.IMU)} ({s.imu_qos.reliability}, depth "
             f"{s.imu_qos.depth}) -> {self.resolve_topic_name(topics.NPTS_ACCEL)}, "
@@ -598,11 +613,15 @@ class RollNode(Node):
         self._pump = _ImuThread(self)
         self._pump.start()
 
-    def destroy_node(self) -> None:
-        """Stop the IMU thread first: it uses the subscription and the publishers."""
+    def stop_input(self) -> None:
+        """Stop the IMU thread (idempotent): no sample is taken or answered after this returns."""
         pump = getattr(self, "_pump", None)
         if pump is not None:
             pump.stop()
+
+    def destroy_node(self) -> None:
+        """Stop the IMU thread first: it uses the subscription and the publishers."""
+        self.stop_input()
         super().destroy_node()
 
     def _publisher(self, msg_type: Any, topic: str, qos: QoSProfile,
@@ -643,7 +662,7 @@ class RollNode(Node):
             return SetParametersResult(successful=False, reason=str(exc))
         changed = {p.name for p in params if p.name in self._specs and candidate[p.name] != self._values[p.name]}
         self._values = candidate
-        with self._lock:
+        with self._locked():
             self._apply(settings, changed)
         return SetParametersResult(successful=True)
 
@@ -708,23 +727,47 @@ class RollNode(Node):
                 taken = take(Imu, True)
                 if taken is None:
                     return False
-                self._on_raw(taken[0])
+                try:
+                    self._on_raw(taken[0])
+                except Exception as exc:  # one sample's failure must not stop the IMU path
+                    self._sample_failed(exc)
+        if self._lock_wanted:
+            time.sleep(_YIELD_S)  # a full burst: let a waiting executor callback have the lock
         return True
+
+    def _sample_failed(self, exc: Exception) -> None:
+        self.failed += 1
+        self._period.failed += 1
+        self.last_failure = repr(exc)
+        if self._period.failed == 1:
+            self.get_logger().error(f"a floor/imu sample failed, counted as failed: {exc!r}")
+
+    @contextlib.contextmanager
+    def _locked(self) -> Iterator[None]:
+        """The lock, for executor callbacks: a streaming IMU thread steps aside at its next burst."""
+        self._lock_wanted += 1
+        try:
+            with self._lock:
+                yield
+        finally:
+            self._lock_wanted -= 1
 
     def _on_raw(self, raw: bytes) -> None:
         """One raw CDR Imu: decoded here, so rclpy never builds the Python message (see module doc)."""
+        t0 = time.perf_counter_ns()
         sample = cdr.decode_imu_message(raw)
         if isinstance(sample, str):
             self.received += 1
             self.undecodable += 1
             self.last_undecodable = sample
+            self._last_cb_mono_ns = time.monotonic_ns()  # input is arriving, if unusable
             self._period.callbacks += 1
             self._period.undecodable += 1
             return
-        self._on_sample(sample)
+        self._on_sample(sample, t0)
 
-    def _on_sample(self, sample: cdr.ImuSample) -> None:
-        t0 = time.perf_counter_ns()
+    def _on_sample(self, sample: cdr.ImuSample, t0: int) -> None:
+        """One decoded sample; ``t0`` is when its raw message was taken (perf_counter ns)."""
         period = self._period
         period.callbacks += 1
         self.received += 1
@@ -781,8 +824,6 @@ class RollNode(Node):
                 self._buf_status[n] = code
                 self._buf_rows[n] = row
                 self._n_buf = n + 1
-                if n + 1 == _FLUSH_AT:
-                    self._flush_gc.trigger()
             else:  # the executor has not taken the rows for a long while
                 self.spectra_skipped += 1
             if not period.answered:
@@ -801,7 +842,7 @@ class RollNode(Node):
 
     def _flush(self) -> None:
         """Hand the waiting rows to the monitor (executor thread; only the copy holds the lock)."""
-        with self._lock:
+        with self._locked():
             n = self._n_buf
             self._n_buf = 0
             if n == 0 or self.monitor is None:
@@ -867,7 +908,7 @@ class RollNode(Node):
         self._run_n = 0
 
     def _on_diag_timer(self) -> None:
-        with self._lock:  # the IMU thread's counters and run bookkeeping, read and reset together
+        with self._locked():  # the IMU thread's counters and run bookkeeping, read and reset together
             status = self._diag_status()
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()
@@ -901,8 +942,8 @@ class RollNode(Node):
         interval_s = self._nominal_ns * 1e-9 if self._nominal_ns else (1.0 / rate_hz if rate_hz > 0 else math.inf)
         mean_us = p.proc_ns / p.callbacks / 1e3 if p.callbacks else 0.0
         load = p.proc_ns * 1e-9 / elapsed_s
-        # Keeping up: the work per sample is well inside a sample interval, the callbacks leave
-        # the executor idle most of the time, and nothing had to be dropped for lag.
+        # Keeping up: the work per sample is well inside a sample interval, the samples leave the
+        # IMU thread idle most of the time, and nothing had to be dropped for lag.
         keeps_up = p.lag_drops == 0 and mean_us * 1e-6 < 0.5 * interval_s and load < 0.8
         idle_s = (now - self._last_cb_mono_ns) * 1e-9 if self._last_cb_mono_ns else math.inf
         timeout_s = self.settings.conditioning.sensor_timeout_s
@@ -921,9 +962,18 @@ class RollNode(Node):
         if p.undecodable:
             level = max(level, DiagnosticStatus.WARN)
             notes.append(f"{p.undecodable} floor/imu messages not decodable: {self.last_undecodable}")
-        if self.spectra_skipped:
+        skipped_now = self.spectra_skipped - self._prev_skipped
+        self._prev_skipped = self.spectra_skipped
+        if skipped_now:
             level = max(level, DiagnosticStatus.WARN)
-            notes.append(f"{self.spectra_skipped} samples left out of the spectra (the executor fell behind)")
+            notes.append(f"{skipped_now} samples left out of the spectra (the executor fell behind)")
+        if self._pump.error is not None:
+            level = DiagnosticStatus.ERROR
+            notes.insert(0, f"IMU thread stopped, no samples are answered: {self._pump.error!r}")
+        failed_now = p.failed
+        if failed_now:
+            level = DiagnosticStatus.ERROR
+            notes.append(f"{failed_now} samples failed: {self.last_failure}")
         if self.monitor_error:
             level = max(level, DiagnosticStatus.WARN)
             notes.append(self.monitor_error)
@@ -940,6 +990,7 @@ class RollNode(Node):
         for k, v in counters.rejected.items():
             kv[topics.DIAG_REJECTED_PREFIX + k] = str(v)
         kv[topics.DIAG_REJECTED_PREFIX + "undecodable"] = str(self.undecodable)
+        kv["failed"] = str(self.failed)
         kv[topics.DIAG_DROPPED_PREFIX + "lag"] = str(self.lag_drops)
         kv[topics.DIAG_DROPPED_PREFIX + "middleware"] = str(self.middleware_lost)
         kv[topics.DIAG_DROPPED_PREFIX + "missed_by_stamp"] = str(self.missed_by_stamp)
@@ -993,8 +1044,14 @@ def main(args: list[str] | None = None) -> int:
     except (NptsRollError, ParameterException) as exc:
         rclpy.logging.get_logger(topics.NODE_NAME).error(f"invalid parameters: {exc}")
         code = 2
+    except Exception:
+        # A signal shuts the context down from another thread; the executor can then fail to
+        # build its wait set ("context is not valid") before it notices. That is a shutdown.
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
+            node.stop_input()  # the counts are final before they are reported
             # A logger of its own: after a signal the context (and the node's /rosout) is gone.
             rclpy.logging.get_logger(f"{topics.NODE_NAME}.shutdown").info(node.final_report())
             node.destroy_node()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import struct
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -148,6 +149,7 @@ def _good_raw(frame: str = "imu") -> bytes:
         (lambda r: r[:12] + b"\xff\xff\x00\x00" + r[16:], "runs past the end"),
         (lambda r: r[:19] + b"X" + r[20:], "lacks its NUL terminator"),
         (lambda r: r[:16] + b"\xff\xfe\xfd" + r[19:], "not valid UTF-8"),
+        (lambda r: r[:4] + struct.pack("<iI", 2**31 - 1, 10**9) + r[12:], "carries past the int32 seconds"),
     ],
 )
 def test_decode_rejects_malformed_messages_naming_the_index(make_bad: Callable[[bytes], bytes], reason_part: str) -> None:

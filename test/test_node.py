@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import signal
+import struct
 import subprocess
 import sys
 import threading
@@ -505,12 +506,16 @@ def test_undecodable_messages_are_counted_and_the_node_goes_on(client: Client) -
     good = bytes(serialize_message(Imu()))
     client.imu_pub.publish(good[:40])  # truncated
     client.imu_pub.publish(b"\x00\x07" + good[2:])  # not CDR_LE
+    # A stamp no answer could carry (nanosec carries past the int32 seconds).
+    client.imu_pub.publish(good[:4] + struct.pack("<iI", 2**31 - 1, 10**9) + good[12:])
     client.publish(stamps[20:], acc[20:], gyro[20:])
     h.spin_until(lambda: len(client.out.patient) >= 40, 30.0, "answers around the bad messages")
     assert sorted(client.out.patient) == [int(s) for s in stamps]
-    h.spin_until(lambda: client.latest_diag().get(topics.DIAG_REJECTED_PREFIX + "undecodable") == str(before + 2), 10.0,
+    h.spin_until(lambda: client.latest_diag().get(topics.DIAG_REJECTED_PREFIX + "undecodable") == str(before + 3), 10.0,
                  "the bad messages counted")
-    assert any("not decodable" in s.message and "unknown CDR encapsulation" in s.message for s in client.out.diagnostics)
+    # The WARN names the last reason.
+    assert any("floor/imu messages not decodable" in s.message and "carries past the int32 seconds" in s.message
+               for s in client.out.diagnostics)
 
 
 def test_a_topic_subscribed_again_is_published_again(client: Client) -> None:
@@ -628,6 +633,49 @@ def test_late_samples_are_dropped_and_counted_but_a_pause_is_not_lag(harness: Ha
         node.destroy_node()
 
 
+def test_a_failing_sample_is_counted_and_the_imu_thread_goes_on(harness: Harness) -> None:
+    """In this process, over DDS: one sample whose processing raises is counted as failed (ERROR in
+    the diagnostics), and the IMU thread answers the samples after it."""
+    from rclpy.parameter import Parameter
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Imu
+
+    from npts_roll.node import RollNode
+
+    node = RollNode(context=harness.context, namespace="/t_fail",
+                    parameter_overrides=[Parameter("imu_qos_reliability", value="reliable")])
+    real_push = node.pipeline.push
+    calls = {"n": 0}
+
+    def push(*args: Any) -> Any:
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise RuntimeError("injected failure")
+        return real_push(*args)
+
+    node.pipeline.push = push  # type: ignore[method-assign]
+    pub = harness.node.create_publisher(Imu, "/t_fail/floor/imu", QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+    try:
+        harness.spin_until(lambda: pub.get_subscription_count() >= 1, START_TIMEOUT_S, "the in-process node's subscription")
+        harness.spin_until(_after(0.3), 1.0, "settling")
+        msg = Imu()
+        msg.linear_acceleration.z = 9.81
+        for i in range(10):
+            s = T0_NS + i * 1_000_000
+            msg.header.stamp.sec, msg.header.stamp.nanosec = s // 1_000_000_000, s % 1_000_000_000
+            pub.publish(msg)
+        harness.spin_until(lambda: node.received >= 10, 10.0, "the samples taken by the IMU thread")
+        assert node.failed == 1 and "injected failure" in node.last_failure
+        assert node.pipeline.counters.answered == 9  # the other nine, before and after the failure
+        with node._locked():
+            status = node._diag_status()
+        assert status.level == b"\x02" and "1 samples failed" in status.message
+        assert {kv.key: kv.value for kv in status.values}["failed"] == "1"
+    finally:
+        node.destroy_node()
+        harness.node.destroy_publisher(pub)
+
+
 def test_samples_missing_between_stamps_are_counted_through_stamp_jitter(harness: Harness) -> None:
     """Host-stamped IMUs jitter: one long interval then a short one is no loss, a hole is."""
     from rclpy.serialization import serialize_message
@@ -657,8 +705,8 @@ def test_samples_missing_between_stamps_are_counted_through_stamp_jitter(harness
 def test_sigint_exits_cleanly_with_a_final_report(roll_node: NodeProcess, client: Client) -> None:
     code = roll_node.stop(signal.SIGINT)
     assert code == 0, roll_node.output
-    # Every message the tests above sent: 1024 + 300 + 1200 samples, 40 + 2 bad messages, 60 samples.
-    received, answered = N1 + 300 + 1200 + 42 + 60, N1 + 300 - len(NAN_AT) + 1200 + 40 + 60
-    assert f"npts_roll roll_node stopped: received {received}, answered {answered}, rejected nonfinite 3, undecodable 2," \
+    # Every message the tests above sent: 1024 + 300 + 1200 samples, 40 + 3 bad messages, 60 samples.
+    received, answered = N1 + 300 + 1200 + 43 + 60, N1 + 300 - len(NAN_AT) + 1200 + 40 + 60
+    assert f"npts_roll roll_node stopped: received {received}, answered {answered}, rejected nonfinite 3, undecodable 3," \
         in roll_node.output
     assert "Traceback" not in roll_node.output

@@ -485,6 +485,7 @@ class _Period:
     answered: int = 0
     undecodable: int = 0
     failed: int = 0
+    spectra_skipped: int = 0
     first_stamp_ns: int = 0
     last_stamp_ns: int = 0
 
@@ -523,7 +524,6 @@ class RollNode(Node):
         # executor's flush timer; rows past the cap are counted, not kept).
         self._cap = _ROWS_CAP
         self.spectra_skipped = 0
-        self._prev_skipped = 0
         self._buf_stamp = np.zeros(self._cap, dtype=np.int64)
         self._buf_status = np.zeros(self._cap, dtype=np.int8)
         self._buf_rows = np.zeros((self._cap, N_COLS))
@@ -568,15 +568,13 @@ class RollNode(Node):
         per_sample = ((AccelStamped, topics.NPTS_ACCEL), (AccelStamped, topics.PATIENT_ACCEL), (JointState, topics.NPTS_STATE))
         try:
             self._npts_pub, self._patient_pub, self._state_pub = (
-                self._publisher(msg_type, topic, out_qos, matched=self._matched_callback(i))
+                self._publisher(msg_type, topic, out_qos, matched=self._matched_callback(i), callback_group=self._imu_group)
                 for i, (msg_type, topic) in enumerate(per_sample))
             for i, pub in enumerate((self._npts_pub, self._patient_pub, self._state_pub)):
                 self._live[i] = pub.get_subscription_count() > 0
         except UnsupportedEventTypeError:  # pragma: no cover - an rmw without matched events: always publish
             self._npts_pub, self._patient_pub, self._state_pub = (
-                self.create_publisher(msg_type, topic, out_qos, callback_group=self._imu_group,
-                                      event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
-                for msg_type, topic in per_sample)
+                self._publisher(msg_type, topic, out_qos, callback_group=self._imu_group) for msg_type, topic in per_sample)
             self._live = [True, True, True]
         # Publishing without rclpy's per-call handle guard: the IMU thread holds the handles in
         # use while it runs (this is the public publish, for samples answered outside it).
@@ -624,19 +622,17 @@ class RollNode(Node):
         self.stop_input()
         super().destroy_node()
 
-    def _publisher(self, msg_type: Any, topic: str, qos: QoSProfile,
-                   matched: Callable[[QoSPublisherMatchedInfo], None] | None = None) -> Any:
-        """A publisher without rclpy's default QoS-event handlers.
+    def _publisher(self, msg_type: Any, topic: str, qos: QoSProfile, *,
+                   matched: Callable[[QoSPublisherMatchedInfo], None] | None = None,
+                   callback_group: ReentrantCallbackGroup | None = None) -> Any:
+        """A publisher without rclpy's default QoS-event handlers (``matched`` only, if given).
 
-        Each handler is one more entity in the wait set the executor rebuilds for every sample;
-        nine publishers with two handlers each more than doubled that set. A subscriber
-        with an incompatible QoS is still told so, on its own side; the IMU subscription keeps
-        its handlers, so a floor IMU publisher offering an incompatible QoS is logged here.
+        Each handler is one more entity in the wait set an executor rebuilds for every callback
+        it takes. A subscriber with an incompatible QoS is still told so, on its own side; the IMU
+        subscription keeps its handlers, so a floor IMU publisher offering an incompatible QoS is
+        logged here.
         """
-        if matched is None:
-            return self.create_publisher(msg_type, topic, qos,
-                                         event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
-        return self.create_publisher(msg_type, topic, qos, callback_group=self._imu_group,
+        return self.create_publisher(msg_type, topic, qos, callback_group=callback_group,
                                      event_callbacks=PublisherEventCallbacks(matched=matched, use_default_callbacks=False))
 
     def _matched_callback(self, index: int) -> Callable[[QoSPublisherMatchedInfo], None]:
@@ -826,6 +822,7 @@ class RollNode(Node):
                 self._n_buf = n + 1
             else:  # the executor has not taken the rows for a long while
                 self.spectra_skipped += 1
+                period.spectra_skipped += 1
             if not period.answered:
                 period.first_stamp_ns = stamp_ns
             period.answered += 1
@@ -962,18 +959,15 @@ class RollNode(Node):
         if p.undecodable:
             level = max(level, DiagnosticStatus.WARN)
             notes.append(f"{p.undecodable} floor/imu messages not decodable: {self.last_undecodable}")
-        skipped_now = self.spectra_skipped - self._prev_skipped
-        self._prev_skipped = self.spectra_skipped
-        if skipped_now:
+        if p.spectra_skipped:
             level = max(level, DiagnosticStatus.WARN)
-            notes.append(f"{skipped_now} samples left out of the spectra (the executor fell behind)")
+            notes.append(f"{p.spectra_skipped} samples left out of the spectra (the executor fell behind)")
         if self._pump.error is not None:
             level = DiagnosticStatus.ERROR
             notes.insert(0, f"IMU thread stopped, no samples are answered: {self._pump.error!r}")
-        failed_now = p.failed
-        if failed_now:
+        if p.failed:
             level = DiagnosticStatus.ERROR
-            notes.append(f"{failed_now} samples failed: {self.last_failure}")
+            notes.append(f"{p.failed} samples failed: {self.last_failure}")
         if self.monitor_error:
             level = max(level, DiagnosticStatus.WARN)
             notes.append(self.monitor_error)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import shutil
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -498,18 +497,9 @@ def test_writer_aborts_on_error_and_leaves_nothing(tmp_path: Path) -> None:
 # interoperability with bags rosbag2 itself wrote
 
 
-def _interop_root() -> Path | None:
-    env = os.environ.get("NPTS_SHARED_DIR")
-    candidates = [Path(env) / "data" / "rosbag2-interop"] if env else []
-    candidates.append(Path(__file__).resolve().parents[2] / "shared" / "data" / "rosbag2-interop")
-    return next((c for c in candidates if c.is_dir()), None)
-
-
-INTEROP = _interop_root()
-needs_interop = pytest.mark.skipif(
-    INTEROP is None,
-    reason="rosbag2 interop bags not found: put shared/ beside the repo or set NPTS_SHARED_DIR to it",
-)
+#: rosbag2-written bags kept in the repo (see test/data/rosbag2-interop/PROVENANCE.md).
+INTEROP = Path(__file__).resolve().parent / "data" / "rosbag2-interop"
+needs_interop = pytest.mark.skipif(not INTEROP.is_dir(), reason="test/data/rosbag2-interop is missing from this checkout")
 
 #: Bags under the interop folder that are *meant* to fail, with the reason.
 EXPECTED_UNREADABLE = {
@@ -520,8 +510,6 @@ EXPECTED_UNREADABLE = {
 
 
 def _interop_dirs() -> Iterator[str]:
-    if INTEROP is None:
-        return
     for meta in sorted(INTEROP.rglob("metadata.yaml")):
         yield meta.parent.relative_to(INTEROP).as_posix()
 
@@ -534,7 +522,6 @@ def _metadata_counts(bag_dir: Path) -> dict[str, int]:
 @needs_interop
 @pytest.mark.parametrize("rel", [r for r in _interop_dirs() if r not in EXPECTED_UNREADABLE])
 def test_rosbag2_written_bags_read_as_their_metadata_states(rel: str) -> None:
-    assert INTEROP is not None
     bag_dir = INTEROP / rel
     info = yaml.safe_load((bag_dir / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     expected_counts = _metadata_counts(bag_dir)
@@ -559,13 +546,11 @@ def test_rosbag2_written_bags_read_as_their_metadata_states(rel: str) -> None:
 @needs_interop
 @pytest.mark.parametrize("rel", sorted(EXPECTED_UNREADABLE))
 def test_rosbag2_bags_meant_to_fail_give_one_line_bag_errors(rel: str) -> None:
-    assert INTEROP is not None
     assert "cannot read bag" in _one_line_bag_error(INTEROP / rel, allow_empty=True)
 
 
 @needs_interop
 def test_rosbag2_empty_bag_is_reported_as_empty() -> None:
-    assert INTEROP is not None
     text = _one_line_bag_error(INTEROP / "head/ros2bag/test/resources/empty_bag")
     assert "holds no messages" in text
     assert "/rosout [rcl_interfaces/msg/Log]" in text
@@ -583,7 +568,6 @@ def test_rosbag2_empty_bag_is_reported_as_empty() -> None:
     ],
 )
 def test_rosbag2_written_bare_files_read_as_their_index_states(rel: str) -> None:
-    assert INTEROP is not None
     path = INTEROP / rel
     if not path.exists():
         pytest.skip(f"{rel} is not in this copy of the interop bags")

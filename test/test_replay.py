@@ -1,7 +1,6 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -18,7 +17,7 @@ from npts_roll.replay import offline
 
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED = REPO / "bags" / "arterial_small"
-SHARED = Path(os.environ.get("NPTS_SHARED_DIR", REPO.parent / "shared")) / "data" / "rosbag2-interop"
+SHARED = REPO / "test" / "data" / "rosbag2-interop"
 
 
 def cli(*args: str) -> subprocess.CompletedProcess[str]:

@@ -51,6 +51,7 @@ if TYPE_CHECKING:
 
     from rosbags.highlevel import AnyReader
     from rosbags.interfaces import Connection, Qos
+    from rosbags.interfaces.typing import Typesdict as Fielddefs
     from rosbags.rosbag2 import Reader as Reader2
     from rosbags.rosbag2 import Writer as Writer2
     from rosbags.rosbag2.storage_mcap import McapReader
@@ -176,6 +177,8 @@ class BagSource:
         """``mcap``, ``sqlite3`` or ``rosbag1``."""
         self.is_ros1 = self._any is not None
         self._cdr_store: Typestore | None = None
+        self._bag_store: Typestore | None = None
+        self._type_errors: dict[str, str] = {}
         self._is_open = True
 
     # context management
@@ -254,6 +257,50 @@ class BagSource:
             )
             self._cdr_store = store
         return self._cdr_store
+
+    def typestore(self) -> Typestore:
+        """Message types as the bag itself defines them, for nested-Imu extraction.
+
+        ROS 1: the connection headers' definitions (with the ROS 2 Header, for CDR converted by
+        :meth:`_to_cdr`). rosbag2: the definitions stored with each topic (metadata.yaml / sqlite3
+        ``message_definitions`` / mcap schemas), parsed like rosbags' AnyReader does
+        (``get_types_from_msg`` / ``get_types_from_idl``), then the Jazzy types for any type the
+        bag does not define. A definition that cannot be parsed is remembered per topic
+        (:meth:`type_error`) instead of refusing the whole bag.
+        """
+        if self.is_ros1:
+            return self._cdr_typestore()
+        if self._bag_store is None:
+            from rosbags.interfaces import MessageDefinitionFormat
+            from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
+
+            store = get_typestore(Stores.EMPTY)
+            for conn in self._reader.connections:
+                fmt, data = conn.msgdef.format, conn.msgdef.data
+                if fmt == MessageDefinitionFormat.NONE or not data:
+                    continue
+                try:
+                    if fmt == MessageDefinitionFormat.MSG:
+                        typs = get_types_from_msg(data, conn.msgtype)
+                    else:
+                        typs = {}
+                        sep = "=" * 80 + "\n"
+                        parts = data.split(sep)[1:] if data.startswith(f"{sep}IDL: ") else [f"IDL: -\n{data}"]
+                        for part in parts:
+                            typs.update(get_types_from_idl(part.split("\n", 1)[1]))
+                    store.register(typs)
+                except Exception as err:  # a definition rosbags cannot parse or that conflicts
+                    self._type_errors.setdefault(conn.topic, _detail(err))
+            jazzy = jazzy_typestore().fielddefs
+            store.register({k: v for k, v in jazzy.items() if k not in store.fielddefs})
+            self._bag_store = store
+        return self._bag_store
+
+    def type_error(self, topic: str) -> str | None:
+        """Why the bag's own definition of ``topic``'s type could not be used, or None."""
+        if not self.is_ros1:
+            self.typestore()
+        return self._type_errors.get(topic)
 
     def _raw_stream(self, topics: set[str] | None) -> Iterator[tuple[Connection, int, bytes | memoryview]]:
         """rosbags' raw stream for ``topics`` (None = all), with rosbags errors left unconverted."""
@@ -480,32 +527,153 @@ def _check_topics(source: BagSource, topics: Iterable[str] | None) -> set[str] |
     return wanted
 
 
-def find_imu_topic(source: BagSource, topic: str | None = None) -> str:
-    """The Imu topic to read: ``topic`` if given (checked), else the only Imu topic, else /floor/imu.
+@dataclass(frozen=True)
+class ImuPath:
+    """Where the floor Imu is: a topic, and the fields leading to a nested ``sensor_msgs/Imu``.
 
-    Raises :class:`BagError` listing the topics and types present when the choice fails.
+    Written as a Foxglove-style message path: the topic, then ``.field`` per level, e.g.
+    ``/vendor/imu.imu`` or ``/ins.data.imu``; a plain Imu topic has no fields.
     """
+
+    topic: str
+    fields: tuple[str, ...] = ()
+    msgtype: str = IMU_MSGTYPE
+    """Type of the topic's messages (the wrapper when ``fields`` is not empty)."""
+
+    def __str__(self) -> str:
+        return self.topic + "".join(f".{f}" for f in self.fields)
+
+    @property
+    def nested(self) -> bool:
+        return bool(self.fields)
+
+
+def parse_message_path(text: str) -> tuple[str, tuple[str, ...]]:
+    """``"/imu.imu"`` -> ``("/imu", ("imu",))``. ROS names have no dots, so the first one ends the topic."""
+    topic, *fields = text.split(".")
+    if not topic or any(not f.isidentifier() for f in fields):
+        msg = f"{text!r} is not a message path; write the topic, then .field for each level, e.g. /imu.imu"
+        raise BagError(msg)
+    return topic, tuple(fields)
+
+
+#: Deepest nesting searched for an Imu (vendor wrappers are one or two levels deep).
+_MAX_NESTING: Final = 8
+
+
+def nested_imu_fields(fielddefs: Fielddefs, msgtype: str) -> list[tuple[str, ...]]:
+    """Field paths from ``msgtype`` to every ``sensor_msgs/msg/Imu`` it holds as a plain field.
+
+    Imus inside arrays or sequences are not single samples and are not offered.
+    """
+    from rosbags.interfaces import Nodetype
+
+    found: list[tuple[str, ...]] = []
+
+    def walk(name: str, prefix: tuple[str, ...], seen: frozenset[str]) -> None:
+        if len(prefix) >= _MAX_NESTING or name not in fielddefs:
+            return
+        for field_name, (node, detail) in fielddefs[name][1]:
+            if node != Nodetype.NAME or not isinstance(detail, str):
+                continue
+            path = (*prefix, field_name)
+            if detail == IMU_MSGTYPE:
+                found.append(path)
+            elif detail not in seen:
+                walk(detail, path, seen | {detail})
+
+    walk(msgtype, (), frozenset({msgtype}))
+    return found
+
+
+def _check_fields(source: BagSource, topic: str, msgtype: str, fields: tuple[str, ...]) -> None:
+    """Raise unless ``fields`` lead from ``msgtype`` to a sensor_msgs/msg/Imu in the bag's types."""
+    from rosbags.interfaces import Nodetype
+
+    problem = source.type_error(topic)
+    if problem is not None:
+        msg = f"bag {source.path}: the stored definition of {msgtype} on {topic} cannot be used ({problem})"
+        raise BagError(msg)
+    defs = source.typestore().fielddefs
+    current = msgtype
+    for depth, name in enumerate(fields):
+        if current not in defs:
+            msg = f"bag {source.path} holds no definition of {current}; it cannot be read on {topic}"
+            raise BagError(msg)
+        kinds = dict(defs[current][1])
+        hint = _path_hint(source, topic, msgtype)
+        where = topic + "".join(f".{f}" for f in fields[:depth])
+        if name not in kinds:
+            msg = f"{where} ({current}) has no field {name!r}; its fields: {', '.join(kinds)}{hint}"
+            raise BagError(msg)
+        node, detail = kinds[name]
+        if node != Nodetype.NAME or not isinstance(detail, str):
+            msg = f"{where}.{name} is not a message field (arrays and plain values cannot hold the Imu){hint}"
+            raise BagError(msg)
+        current = detail
+    if current != IMU_MSGTYPE:
+        path = topic + "".join(f".{f}" for f in fields)
+        msg = f"{path} is a {current}, not a {IMU_MSGTYPE}{_path_hint(source, topic, msgtype)}"
+        raise BagError(msg)
+
+
+def _path_hint(source: BagSource, topic: str, msgtype: str) -> str:
+    paths = [str(ImuPath(topic, f, msgtype)) for f in nested_imu_fields(source.typestore().fielddefs, msgtype)]
+    return f"; the Imu inside it is at {', '.join(paths)}" if paths else ""
+
+
+def _nested_candidates(source: BagSource) -> list[ImuPath]:
+    """Every nested Imu in the bag's non-Imu topics (definitions that fail to parse are skipped)."""
+    present = source.topics()
+    out: list[ImuPath] = []
+    for name, msgtype in sorted(present.items()):
+        if msgtype == IMU_MSGTYPE or source.type_error(name) is not None:
+            continue
+        try:
+            defs = source.typestore().fielddefs
+        except Exception:  # the bag's definitions do not even load: no nested Imu can be found
+            return []
+        out.extend(ImuPath(name, f, msgtype) for f in nested_imu_fields(defs, msgtype))
+    return out
+
+
+def resolve_imu_path(source: BagSource, topic: str | None = None) -> ImuPath:
+    """The floor Imu to read (see :func:`find_imu_topic`), as a topic and nested fields."""
     present = source.topics()
     listing = _describe_topics(present)
     if topic is not None:
-        if topic not in present:
-            msg = f"bag {source.path} has no topic {topic}; topics present: {listing}"
+        name, fields = parse_message_path(topic)
+        if name not in present:
+            msg = f"bag {source.path} has no topic {name}; topics present: {listing}"
             raise BagError(msg)
-        if present[topic] != IMU_MSGTYPE:
+        msgtype = present[name]
+        if fields:
+            _check_fields(source, name, msgtype, fields)
+            return ImuPath(name, fields, msgtype)
+        if msgtype != IMU_MSGTYPE:
             msg = (
-                f"topic {topic} in bag {source.path} carries {present[topic]}, not {IMU_MSGTYPE}; "
-                f"name an Imu topic (topics present: {listing})"
+                f"topic {name} in bag {source.path} carries {msgtype}, not {IMU_MSGTYPE}"
+                f"{_path_hint(source, name, msgtype) or f'; name an Imu topic (topics present: {listing})'}"
             )
             raise BagError(msg)
-        return topic
+        return ImuPath(name)
     imu_topics = sorted(name for name, msgtype in present.items() if msgtype == IMU_MSGTYPE)
     if len(imu_topics) == 1:
-        return imu_topics[0]
+        return ImuPath(imu_topics[0])
     if not imu_topics:
-        msg = f"bag {source.path} has no {IMU_MSGTYPE} topic; topics present: {listing}"
+        nested = _nested_candidates(source)
+        if len(nested) == 1:
+            return nested[0]
+        if nested:
+            msg = (
+                f"bag {source.path} has no plain {IMU_MSGTYPE} topic and several nested ones "
+                f"({', '.join(map(str, nested))}); name one with --topic"
+            )
+            raise BagError(msg)
+        msg = f"bag {source.path} has no {IMU_MSGTYPE} topic, plain or nested; topics present: {listing}"
         raise BagError(msg)
     if DEFAULT_IMU_TOPIC in imu_topics:
-        return DEFAULT_IMU_TOPIC
+        return ImuPath(DEFAULT_IMU_TOPIC)
     msg = (
         f"bag {source.path} has several {IMU_MSGTYPE} topics ({', '.join(imu_topics)}) and none is "
         f"{DEFAULT_IMU_TOPIC}; name the one to use (topics present: {listing})"
@@ -513,26 +681,74 @@ def find_imu_topic(source: BagSource, topic: str | None = None) -> str:
     raise BagError(msg)
 
 
+def find_imu_topic(source: BagSource, topic: str | None = None) -> str:
+    """The Imu to read, as a message path: ``topic`` if given (checked), else the only Imu topic,
+    else /floor/imu, else the only Imu nested in another message (``/topic.field...``).
+
+    ``topic`` may itself be a message path (``/imu.imu``). Raises :class:`BagError` listing the
+    topics and types present when the choice fails.
+    """
+    return str(resolve_imu_path(source, topic))
+
+
+class ImuExtractor:
+    """Takes the nested Imu out of wrapper messages and re-serializes it as plain Imu CDR.
+
+    Uses the bag's own type definitions (:meth:`BagSource.typestore`). rosbags' Python
+    (de)serializers cost tens of microseconds a message: fine for the 20-1000 Hz of an IMU.
+    """
+
+    def __init__(self, source: BagSource, path: ImuPath) -> None:
+        self.path = path
+        self._store = source.typestore()
+
+    def extract(self, raw: bytes | memoryview) -> bytes | str:
+        """Plain little-endian CDR ``sensor_msgs/msg/Imu``, or the reason it cannot be had."""
+        try:
+            obj = self._store.deserialize_cdr(raw, self.path.msgtype)
+        except Exception as err:  # any malformed wrapper: counted by the caller
+            return f"cannot decode {self.path.msgtype}: {_detail(err)}"
+        for name in self.path.fields:
+            obj = getattr(obj, name)
+        try:
+            return bytes(self._store.serialize_cdr(obj, IMU_MSGTYPE, little_endian=True))
+        except Exception as err:  # values that do not fit the Imu definition
+            return f"cannot re-encode the nested Imu: {_detail(err)}"
+
+
 def read_imu(source: BagSource, topic: str | None = None) -> ImuRead:
-    """Read a whole Imu topic (default: :func:`find_imu_topic`) into arrays.
+    """Read a whole Imu (default: :func:`find_imu_topic`; a message path for a nested one) into arrays.
 
     Messages that cannot be decoded are counted in ``rejected`` with their reason, never dropped
     silently. Raises :class:`BagError` for a missing or wrong topic, damage found while reading,
     or when fewer messages could be read than the bag's metadata lists.
     """
-    name = find_imu_topic(source, topic)
-    fast = _read_topic_mcap(source, name)
-    if fast is not None:
-        return _finish_imu_read(source, name, *fast, {})
+    path = resolve_imu_path(source, topic)
+    name = path.topic
+    if not path.nested:
+        fast = _read_topic_mcap(source, name)
+        if fast is not None:
+            return _finish_imu_read(source, path, *fast, {})
     log_times, raws, pre_rejected = source._collect(name)
+    if path.nested:
+        extractor = ImuExtractor(source, path)
+        for i, raw in enumerate(raws):
+            if i in pre_rejected:
+                continue
+            got = extractor.extract(raw)
+            if isinstance(got, str):
+                pre_rejected[i] = got
+                raws[i] = b""
+            else:
+                raws[i] = got
     buf, offsets, lengths = join_raw(raws)
     del raws
-    return _finish_imu_read(source, name, buf, offsets, lengths, np.asarray(log_times, dtype=np.int64), pre_rejected)
+    return _finish_imu_read(source, path, buf, offsets, lengths, np.asarray(log_times, dtype=np.int64), pre_rejected)
 
 
 def _finish_imu_read(
     source: BagSource,
-    name: str,
+    path: ImuPath,
     buf: bytes | np.ndarray,
     offsets: np.ndarray,
     lengths: np.ndarray,
@@ -540,6 +756,7 @@ def _finish_imu_read(
     pre_rejected: Mapping[int, str],
 ) -> ImuRead:
     n_read = int(offsets.shape[0])
+    name = path.topic
     expected = source.topic_message_counts().get(name, 0)
     if n_read < expected:
         msg = (
@@ -553,7 +770,7 @@ def _finish_imu_read(
         for i, reason in zip(result.rejected_index.tolist(), result.rejected_reason, strict=True)
     )
     return ImuRead(
-        topic=name,
+        topic=str(path),
         imu=result.batch,
         log_time_ns=log_time_ns[result.accepted_index] if rejected else log_time_ns,
         n_read=n_read,
@@ -967,7 +1184,7 @@ class BagSink:
         self.compression: CompressionName = compression
         self.max_file_size_bytes = max_file_size_bytes
         self._custom: dict[str, str] = {}
-        self._topics: dict[str, tuple[str, tuple[Qos, ...]]] = {}
+        self._topics: dict[str, tuple[str, tuple[Qos, ...], Typestore | None]] = {}
         self._pieces: list[_Piece] = []
         for key, value in (custom_data or {}).items():
             self.set_custom_data(key, value)
@@ -1016,19 +1233,28 @@ class BagSink:
         writer.open()
         piece = _Piece(writer, staging)
         self._pieces = [piece]
-        for topic, (msgtype, qos) in self._topics.items():
-            piece.conns[topic] = self._add_connection(writer, topic, msgtype, qos)
+        for topic, (msgtype, qos, store) in self._topics.items():
+            piece.conns[topic] = self._add_connection(writer, topic, msgtype, qos, store)
 
     @staticmethod
-    def _add_connection(writer: Writer2, topic: str, msgtype: str, qos: Sequence[Qos]) -> Connection:
-        store = jazzy_typestore()
+    def _add_connection(
+        writer: Writer2, topic: str, msgtype: str, qos: Sequence[Qos], typestore: Typestore | None = None
+    ) -> Connection:
+        store = typestore or jazzy_typestore()
         if msgtype not in store.fielddefs:
-            msg = f"message type {msgtype!r} is not a ROS 2 Jazzy type; spell it like sensor_msgs/msg/Imu"
+            msg = (
+                f"message type {msgtype!r} is not a ROS 2 Jazzy type; spell it like sensor_msgs/msg/Imu, "
+                "or pass the typestore that defines it"
+            )
             raise BagError(msg)
         return writer.add_connection(topic, msgtype, typestore=store, offered_qos_profiles=list(qos))
 
-    def add_topic(self, name: str, msgtype: str, *, qos: Sequence[Qos] = ()) -> None:
-        """Declare a topic before writing to it. ``qos`` are rosbags ``Qos`` offered profiles."""
+    def add_topic(self, name: str, msgtype: str, *, qos: Sequence[Qos] = (), typestore: Typestore | None = None) -> None:
+        """Declare a topic before writing to it. ``qos`` are rosbags ``Qos`` offered profiles.
+
+        ``typestore`` defines ``msgtype`` when it is no Jazzy type (a vendor message); its
+        definition is stored in the bag, as rosbag2 does, so readers need nothing installed.
+        """
         self._check_open()
         if name in self._topics:
             if self._topics[name][0] != msgtype:
@@ -1036,8 +1262,8 @@ class BagSink:
                 raise BagError(msg)
             return
         piece = self._pieces[0]
-        piece.conns[name] = self._add_connection(piece.writer, name, msgtype, qos)
-        self._topics[name] = (msgtype, tuple(qos))
+        piece.conns[name] = self._add_connection(piece.writer, name, msgtype, qos, typestore)
+        self._topics[name] = (msgtype, tuple(qos), typestore)
 
     def write_raw(self, topic: str, stamp_ns: int, raw: bytes | memoryview) -> None:
         """Write one raw CDR message at log time ``stamp_ns``."""
@@ -1196,17 +1422,24 @@ def write_ros1_bag(
     path: str | os.PathLike[str],
     topics: Mapping[str, str],
     messages: Iterable[tuple[str, int, bytes | memoryview]],
+    *,
+    extra_types: Mapping[str, str] | None = None,
 ) -> int:
     """Write a ROS 1 bag from ROS 2 CDR messages; returns the number written.
 
     ``topics`` maps topic -> ROS 2 type name (``sensor_msgs/msg/Imu``); ``messages`` yields
     ``(topic, log_time_ns, raw CDR)``. The bag carries ROS 1 (Noetic) definitions; headers get
-    ``seq = 0``. Used by the tests of the ROS 1 read path.
+    ``seq = 0``. ``extra_types`` adds message types by name -> ``.msg`` text (vendor messages,
+    written into the connection headers as rosbag does). Used by the tests of the ROS 1 read path.
     """
     from rosbags.rosbag1 import Writer as Writer1
-    from rosbags.typesys import Stores, get_typestore
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     noetic = get_typestore(Stores.ROS1_NOETIC)
+    jazzy_extra: dict[str, object] = {}
+    for name, text in (extra_types or {}).items():
+        noetic.register(get_types_from_msg(text, name))
+        jazzy_extra.update(get_types_from_msg(text, name))
     convert_store = get_typestore(Stores.EMPTY)
     convert_store.register({**noetic.fielddefs, "std_msgs/msg/Header": jazzy_typestore().fielddefs["std_msgs/msg/Header"]})
     out = Path(path)

@@ -11,6 +11,11 @@ channels are independent of the conditioning that the node and the fit apply.
 
 The bag's metadata (``custom_data``) says that it is synthetic, with which command and seed it
 was made and with which model parameters, so no one mistakes it for a road test.
+
+``make-bag --from-csv FILE.csv OUT`` instead turns a CSV recording (:mod:`npts_roll.csvio`) into a
+bag with one ``/floor/imu`` topic, for live replay through the node: stamps and log times are
+the CSV's times, and the axes the CSV lacks are recorded in ``custom_data``
+(``npts_roll.unmeasured_axes``) and, for a whole missing sensor, as covariance element 0 = -1.
 """
 
 from __future__ import annotations
@@ -29,9 +34,11 @@ from . import __version__
 from .bags import write_bag
 from .cdr import ImuBatch, encode_imu_batch
 from .conditioning import ConditioningConfig
-from .errors import ParameterError
+from .csvio import CsvOptions, add_csv_arguments, csv_options
+from .errors import InputDataError, ParameterError
 from .imu_sim import ImuNoise, add_noise, body_imus, floor_imu
 from .integrate import IntegratorConfig, simulate
+from .measured import UNMEASURED_KEY
 from .model import RELATIVE
 from .params import RollParams
 from .roadgen import MountPoint, RoadSpec, VehicleParams, road_floor_motion
@@ -143,6 +150,31 @@ def make_bag(out: Path, spec: BagSpec, params: RollParams, *, command: str) -> d
             "floor_vertical_rms_m_s2": float(np.std(zdd))}
 
 
+def bag_from_csv(csv_path: Path, out: Path, *, options: CsvOptions, storage: str = "mcap", command: str = "") -> dict[str, object]:
+    """Write the CSV recording at ``csv_path`` as a one-topic Imu bag at ``out``; returns a summary."""
+    rec = options.read(csv_path)
+    imu = rec.imu
+    if len(imu) > 1 and np.any(np.diff(imu.stamp_ns) < 0):
+        bad = int(np.flatnonzero(np.diff(imu.stamp_ns) < 0)[0]) + 1
+        raise InputDataError(f"{csv_path}: data row {bad + 1} goes back in time; a bag's log times must not")
+    missing = rec.axes.missing_names()
+    custom = {
+        "npts_roll.source_csv": str(csv_path),
+        "npts_roll.generator": f"npts_roll {__version__} make-bag --from-csv",
+        "npts_roll.csv_columns": json.dumps(rec.columns),
+        UNMEASURED_KEY: json.dumps({FLOOR_TOPIC: ",".join(missing)}),
+    }
+    if command:
+        custom["npts_roll.command"] = command
+    with write_bag(out, storage=storage, custom_data=custom) as sink:  # type: ignore[arg-type]
+        sink.add_topic(FLOOR_TOPIC, "sensor_msgs/msg/Imu")
+        sink.write_raw_batch(FLOOR_TOPIC, imu.stamp_ns, encode_imu_batch(imu))
+    duration_s = float(imu.stamp_ns[-1] - imu.stamp_ns[0]) * 1e-9 if len(imu) else 0.0
+    return {"path": str(out), "messages": len(imu), "topics": [FLOOR_TOPIC], "duration_s": duration_s,
+            "source_csv": str(csv_path), "columns": rec.columns, "ignored_columns": list(rec.ignored),
+            "not_measured": missing}
+
+
 def add_make_bag_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out", help="output bag directory (must not exist)")
     parser.add_argument("--road-class", default="C", choices=list("ABCDEFGH"), help="ISO 8608 class (default C)")
@@ -160,9 +192,17 @@ def add_make_bag_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--accel-bias", type=float, default=0.03, help="accelerometer bias on each axis [m/s^2]")
     parser.add_argument("--gyro-bias", type=float, default=0.002, help="gyro bias on each axis [rad/s]")
     parser.add_argument("--mount-yaw", type=float, default=0.0, metavar="RAD", help="floor IMU yaw on the floor [rad]")
+    parser.add_argument("--from-csv", metavar="FILE.csv",
+                        help="write this CSV recording as a /floor/imu bag instead of a synthetic road test")
+    add_csv_arguments(parser)
 
 
 def run_make_bag(args: argparse.Namespace) -> int:
+    if args.from_csv:
+        result = bag_from_csv(Path(args.from_csv), Path(args.out), options=csv_options(args), storage=args.storage,
+                              command="npts-roll make-bag " + " ".join(shlex.quote(a) for a in sys.argv[2:]))
+        print(json.dumps(result))
+        return 0
     params = RollParams.load_yaml(args.params) if args.params else RollParams()
     spec = BagSpec(road_class=args.road_class, speed_kmh=args.speed_kmh, duration_s=args.duration,
                    imu_rate_hz=args.rate, seed=args.seed, measured=not args.no_measured, storage=args.storage,

@@ -21,19 +21,22 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict
+import warnings
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from . import topics
-from .bags import BagSource, find_imu_topic, open_bag, read_imu, write_bag
+from .bags import BagSource, ImuRead, find_imu_topic, open_bag, read_imu, write_bag
 from .cdr import ImuBatch, encode_accel_stamped_batch, encode_joint_state_batch
 from .conditioning import ACCEPTED, ConditioningConfig
-from .errors import BagError
+from .csvio import CsvOptions, add_csv_arguments, csv_options, is_csv
+from .errors import BagError, InputDataError
 from .identify import body_spectra
 from .integrate import IntegratorConfig
 from .iso2631 import ExposureMeter
+from .measured import UNMEASURED_KEY, MeasuredChannels, SensorAxes, null_unmeasured
 from .monitoring import EXPOSURES, prediction_spectra
 from .params import RollParams
 from .pipeline import Pipeline, Predictions
@@ -88,8 +91,13 @@ def offline(
     conditioning: ConditioningConfig | None = None,
     write_mcap: bool = True,
     plot: bool = True,
+    csv: CsvOptions | None = None,
 ) -> dict[str, object]:
-    """Run a bag through the pipeline; write the outputs into ``out_dir``; return the summary."""
+    """Run a bag (or a CSV recording) through the pipeline; write the outputs into ``out_dir``; return the summary.
+
+    ``topic`` may be a message path to an Imu nested in another message (``/imu.imu``); ``csv``
+    says how to read a ``.csv`` recording (units, rate).
+    """
     t0 = time.perf_counter()
     out = Path(out_dir)
     if out.exists() and any(out.iterdir()):
@@ -97,7 +105,7 @@ def offline(
     worker = ReportWorker().start() if plot else None
     try:
         return _offline(bag, out, worker, t0, topic=topic, params=params, integrator=integrator,
-                        conditioning=conditioning, write_mcap=write_mcap)
+                        conditioning=conditioning, write_mcap=write_mcap, csv=csv)
     finally:
         if worker is not None:
             worker.cancel()
@@ -114,11 +122,11 @@ def _offline(
     integrator: IntegratorConfig | None,
     conditioning: ConditioningConfig | None,
     write_mcap: bool,
+    csv: CsvOptions | None = None,
 ) -> dict[str, object]:
-    with open_bag(bag) as source:
-        name = find_imu_topic(source, topic)
-        floor = read_imu(source, name)
-        bodies = _read_bodies(source, exclude=name)
+    source_in = open_floor_input(bag, topic=topic, csv=csv)
+    name, floor, bodies = source_in.name, source_in.read, source_in.bodies
+    channels = MeasuredChannels.from_sensor(source_in.axes, (conditioning or ConditioningConfig()).sensor_to_sae())
     t_read = time.perf_counter()
     if floor.n_accepted == 0:
         raise BagError(f"{bag}: topic {name} has no decodable messages ({floor.n_rejected} rejected)")
@@ -133,16 +141,22 @@ def _offline(
     config = WelchConfig.matlab(fs_hz)
     if len(pred) < config.nperseg:
         raise BagError(f"{bag}: {len(pred)} samples are fewer than one {config.nperseg}-point Welch segment")
-    spectra = prediction_spectra(pred, config)
-    measured = body_spectra(bodies.get(NPTS_TOPIC), bodies.get(PATIENT_TOPIC), config) if bodies else {}
-    exposure = _exposure(pred, fs_hz)
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
+        # A channel that was not measured is zeros: its spectra and metrics warn (log of zero,
+        # 0/0) and are nulled below, so those warnings say nothing the summary does not.
+        if not channels.complete:
+            warnings.simplefilter("ignore")
+        spectra = prediction_spectra(pred, config)
+        measured = body_spectra(bodies.get(NPTS_TOPIC), bodies.get(PATIENT_TOPIC), config) if bodies else {}
+        exposure = _exposure(pred, fs_hz)
+    shown = {k: v for k, v in spectra.items() if channels.measures(k)}  # report and psd.csv
     t_analysis = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     if worker is not None:  # drawn in parallel with the writing below
-        worker.submit(out / "report.png", spectra, measured, title=f"{Path(bag).name}: {name}")
+        worker.submit(out / "report.png", shown, measured, title=f"{Path(bag).name}: {name}" + _not_measured_note(channels))
     written = write_predictions(out / "predictions.mcap", pred) if write_mcap else 0
     t_write = time.perf_counter()
-    _write_psd_csv(out / "psd.csv", spectra, measured)
+    _write_psd_csv(out / "psd.csv", shown, measured)
     counters = pipe.counters.as_dict()
     read_rejections = floor.rejected_by_reason()
     duration_s = (imu.stamp_ns.max() - imu.stamp_ns.min()) * 1e-9 if len(imu) else 0.0
@@ -165,6 +179,7 @@ def _offline(
         "welch": {"nperseg": config.nperseg, "noverlap": config.noverlap, "nfft": config.nfft, "window": "hamming (symmetric)"},
         "model": params.to_dict() if params else RollParams().to_dict(),
     }
+    null_unmeasured(summary, channels)
     # Nothing is lost: every message read was answered, rejected by the pipeline, or not decodable.
     accounted = int(counters["answered"]) + sum(pipe.counters.rejected.values()) + floor.n_rejected  # type: ignore[call-overload]
     summary["unaccounted"] = floor.n_read - accounted
@@ -179,6 +194,46 @@ def _offline(
     summary["real_time_factor"] = duration_s / wall if wall > 0 else None
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     return summary
+
+
+@dataclass(frozen=True, eq=False)
+class FloorInput:
+    """The floor IMU of a recording, its body IMUs, and which sensor axes it really measured."""
+
+    name: str
+    """Message path of the floor Imu in a bag, or the CSV file's name."""
+    read: ImuRead
+    bodies: dict[str, ImuBatch]
+    axes: SensorAxes
+
+
+def open_floor_input(path: str | Path, *, topic: str | None = None, csv: CsvOptions | None = None) -> FloorInput:
+    """Read the floor IMU from a bag (plain or nested Imu) or a CSV recording."""
+    if is_csv(path):
+        if topic is not None:
+            raise InputDataError(f"{path} is a CSV recording: it has no topics, drop --topic {topic}")
+        rec = (csv or CsvOptions()).read(path)
+        read = ImuRead(topic=Path(path).name, imu=rec.imu, log_time_ns=rec.imu.stamp_ns, n_read=rec.n_rows, rejected=())
+        return FloorInput(Path(path).name, read, {}, rec.axes)
+    with open_bag(path) as source:
+        name = find_imu_topic(source, topic)
+        floor = read_imu(source, name)
+        bodies = _read_bodies(source, exclude=name)
+        recorded = source.custom_data.get(UNMEASURED_KEY)
+    imu = floor.imu
+    axes = SensorAxes.from_imu_covariances(imu.linear_acceleration_cov, imu.angular_velocity_cov)
+    if recorded:
+        try:
+            missing = str(json.loads(recorded).get(name, ""))
+        except (ValueError, AttributeError):
+            raise BagError(f"bag {path}: custom_data {UNMEASURED_KEY} is not a JSON object; rewrite it with make-bag") from None
+        axes = axes & SensorAxes.from_names(missing, f"the bag's {UNMEASURED_KEY} lists {missing}")
+    return FloorInput(name, floor, bodies, axes)
+
+
+def _not_measured_note(channels: MeasuredChannels) -> str:
+    missing = channels.not_measured()
+    return f" (not measured: {', '.join(missing)})" if missing else ""
 
 
 def _read_bodies(source: BagSource, *, exclude: str) -> dict[str, ImuBatch]:
@@ -205,14 +260,16 @@ def _write_psd_csv(path: Path, spectra: dict[str, Spectrum], measured: dict[str,
 
 
 def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("bag", help="rosbag2 directory or file (sqlite3 .db3, .mcap) or ROS 1 .bag")
-    parser.add_argument("--topic", help="floor IMU topic (default: the only Imu topic, or /floor/imu)")
+    parser.add_argument("bag", help="rosbag2 directory or file (sqlite3 .db3, .mcap), ROS 1 .bag, or (offline) a .csv recording")
+    parser.add_argument("--topic", help="floor IMU topic, or a message path to an Imu inside another message "
+                        "(/imu.imu); default: the only Imu topic, /floor/imu, or the only nested Imu")
     parser.add_argument("--offline", action="store_true", help="run in-process as fast as possible, no ROS")
     parser.add_argument("--out", metavar="DIR", help="offline: output directory (default out/<bag name>)")
     parser.add_argument("--params", metavar="FILE", help="offline: model parameters YAML (default: the paper's)")
     parser.add_argument("--dt", type=float, default=1e-3, metavar="S", help="offline: integrator step (default 0.001)")
     parser.add_argument("--no-predictions", action="store_true", help="offline: skip writing predictions.mcap")
     parser.add_argument("--no-plot", action="store_true", help="offline: skip report.png")
+    add_csv_arguments(parser)
     from .player import add_live_arguments
 
     add_live_arguments(parser)
@@ -226,12 +283,13 @@ def run_replay(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("out") / Path(args.bag).name
     params = RollParams.load_yaml(args.params) if args.params else RollParams()
     summary = offline(args.bag, out, topic=args.topic, params=params, integrator=IntegratorConfig(dt_s=args.dt),
-                      write_mcap=not args.no_predictions, plot=not args.no_plot)
+                      write_mcap=not args.no_predictions, plot=not args.no_plot, csv=csv_options(args))
     short = {k: summary[k] for k in ("topic", "messages_read", "answered", "rejected", "resets", "outputs_written",
                                      "psd_peak_hz", "real_time_factor")}
-    vert = summary["iso2631"]["patient_vertical"]  # type: ignore[index]
+    vert = summary["iso2631"]["patient_vertical"] or {}  # type: ignore[index]
     short["patient_vertical_a_w_rms_m_s2"] = vert.get("a_w_rms_m_s2")
     short["patient_vertical_vdv_m_s175"] = vert.get("vdv_m_s175")
+    short["not_measured"] = summary["measured_channels"]["outputs_not_measured"]  # type: ignore[index]
     print(json.dumps(short, indent=2, default=float))
     print(f"report: {out / 'report.png'}  summary: {out / 'summary.json'}  predictions: {out / 'predictions.mcap'}")
     return 0

@@ -150,7 +150,9 @@ def make_bag(out: Path, spec: BagSpec, params: RollParams, *, command: str) -> d
             "floor_vertical_rms_m_s2": float(np.std(zdd))}
 
 
-def bag_from_csv(csv_path: Path, out: Path, *, options: CsvOptions, storage: str = "mcap", command: str = "") -> dict[str, object]:
+def bag_from_csv(
+    csv_path: Path, out: Path, *, options: CsvOptions, storage: str = "mcap", command: str = ""
+) -> dict[str, object]:
     """Write the CSV recording at ``csv_path`` as a one-topic Imu bag at ``out``; returns a summary."""
     rec = options.read(csv_path)
     imu = rec.imu

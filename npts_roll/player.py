@@ -12,16 +12,20 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import select
 import sys
 import termios
 import time
 import tty
+from collections import Counter
 from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any
 
 from . import topics
-from .bags import BagSource, iter_raw, open_bag, write_bag
+from .bags import BagSource, ImuExtractor, open_bag, parse_message_path, resolve_imu_path, write_bag
+from .cdr import IMU_MSGTYPE, decode_imu_message
 from .errors import BagError, ParameterError
 
 #: The node's outputs that ``--record`` takes: every topic of the contract but its input.
@@ -35,7 +39,8 @@ def add_live_arguments(parser: argparse.ArgumentParser) -> None:
     live.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip the first S seconds")
     live.add_argument("--playback-duration", type=float, default=None, metavar="S", help="play at most S seconds")
     live.add_argument("--delay", type=float, default=0.0, metavar="S", help="wait S seconds before playing")
-    live.add_argument("--topics", nargs="+", metavar="TOPIC", help="play only these topics")
+    live.add_argument("--topics", nargs="+", metavar="TOPIC",
+                      help="play only these topics; TOPIC.field... publishes the sensor_msgs/Imu nested there")
     live.add_argument("--remap", nargs="+", default=[], metavar="FROM:=TO", help="rename topics on playback")
     live.add_argument("--clock", nargs="?", const=100.0, type=float, default=None, metavar="HZ",
                       help="publish /clock from the bag time (default 100 Hz when given)")
@@ -47,6 +52,8 @@ def add_live_arguments(parser: argparse.ArgumentParser) -> None:
     live.add_argument("--wait-subscribers", type=float, default=5.0, metavar="S",
                       help="wait up to S seconds for a subscriber on each topic before playing (default 5)")
     live.add_argument("--no-progress", action="store_true", help="no progress bar")
+    live.add_argument("--ack-timeout", type=float, default=5.0, metavar="S",
+                      help="at the end, wait up to S seconds for reliable subscribers to acknowledge (default 5)")
 
 
 def _remaps(items: list[str]) -> dict[str, str]:
@@ -68,15 +75,139 @@ def message_class(msgtype: str) -> Any:
         raise BagError(f"message type {msgtype} is not installed; it cannot be published") from None
 
 
-def _schedule(source: BagSource, args: argparse.Namespace) -> Iterator[tuple[str, str, int, bytes | memoryview]]:
+@dataclass(frozen=True)
+class PlayTopic:
+    """One played stream: the bag topic, the type published, and for a nested Imu how to get it."""
+
+    topic: str
+    published_type: str
+    extractor: ImuExtractor | None = None
+
+
+def plan_topics(source: BagSource, selected: list[str] | None) -> dict[str, PlayTopic]:
+    """Bag topic -> what to publish. ``selected`` may name nested Imus by message path (/imu.imu)."""
+    present = source.topics()
+    plan: dict[str, PlayTopic] = {}
+    for item in selected or sorted(present):
+        name, fields = parse_message_path(item)
+        if name not in present:
+            raise BagError(f"topic {name} is not in {source.path}; it has {', '.join(sorted(present))}")
+        if name in plan:
+            raise ParameterError(f"--topics names {name} twice; play it once, plain or as one nested Imu")
+        if fields:
+            path = resolve_imu_path(source, item)
+            plan[name] = PlayTopic(name, IMU_MSGTYPE, ImuExtractor(source, path))
+        else:
+            plan[name] = PlayTopic(name, present[name])
+    return plan
+
+
+class Checker:
+    """Whether a raw CDR message can be published so that a subscriber can read it, and if not why.
+
+    Imu messages go through the fast decoder (the node's own check); other types are deserialized
+    with the bag's own definitions. An empty or truncated message would be sent and silently
+    dropped by every subscriber: it is counted here instead.
+    """
+
+    def __init__(self, source: BagSource) -> None:
+        self._source = source
+
+    def problem(self, raw: bytes | memoryview, msgtype: str) -> str | None:
+        if len(raw) == 0:
+            return "empty (0 bytes, no CDR header)"
+        if len(raw) < 4:
+            return f"shorter than the 4-byte CDR header ({len(raw)} bytes)"
+        if msgtype == IMU_MSGTYPE:
+            got = decode_imu_message(raw)
+            return got if isinstance(got, str) else None
+        try:
+            self._source.typestore().deserialize_cdr(raw, msgtype)
+        except Exception as err:  # any malformed message: counted, never sent
+            return f"not a well-formed {msgtype} ({type(err).__name__})"
+        return None
+
+
+def _schedule(
+    source: BagSource, args: argparse.Namespace, plan: dict[str, PlayTopic], checker: Checker, skipped: Counter[str]
+) -> Iterator[tuple[str, int, bytes]]:
+    """(topic, log time, publishable CDR) in log-time order; the rest counted in ``skipped`` by reason."""
     start = source.start_ns + int(args.start_offset * 1e9)
     stop = start + int(args.playback_duration * 1e9) if args.playback_duration is not None else None
-    for msg in iter_raw(source, args.topics):
-        if msg.log_time_ns < start:
+    for topic, _msgtype, log_ns, raw, error in source._messages(set(plan)):
+        if log_ns < start:
             continue
-        if stop is not None and msg.log_time_ns > stop:
+        if stop is not None and log_ns > stop:
             break
-        yield msg.topic, msg.msgtype, msg.log_time_ns, msg.rawdata
+        if error is not None:
+            skipped[f"{topic}: {error}"] += 1
+            continue
+        entry = plan[topic]
+        data: bytes | memoryview | str = raw
+        if entry.extractor is not None:
+            data = entry.extractor.extract(raw) if len(raw) else "empty (0 bytes, no CDR header)"
+        problem = data if isinstance(data, str) else checker.problem(data, entry.published_type)
+        if problem is not None:
+            skipped[f"{topic}: {problem}"] += 1
+            continue
+        assert not isinstance(data, str)
+        yield topic, log_ns, bytes(data)
+
+
+class Progress:
+    """The live progress line: messages of the played topics, percent, bag time, time left.
+
+    Pure: it is told the wall time, so it is tested without a clock. ``due`` says when a line is
+    wanted: every ``interval_s`` of wall time (the player also asks while it waits between two
+    sparse messages), so the line moves at any rate.
+    """
+
+    def __init__(self, total: int, start_ns: int, end_ns: int, rate: float, *, estimated: bool = False,
+                 interval_s: float = 0.25) -> None:
+        self.total = total
+        self.start_ns = start_ns
+        self.end_ns = end_ns
+        self.rate = rate
+        self.estimated = estimated
+        self.interval_s = interval_s
+        self._last = -math.inf
+
+    def due(self, now_s: float) -> bool:
+        return now_s - self._last >= self.interval_s
+
+    def line(self, now_s: float, done: int, bag_ns: int, *, paused: bool = False) -> str:
+        """``done`` messages handled (published or counted as not publishable), bag clock at ``bag_ns``."""
+        self._last = now_s
+        span = max(self.end_ns - self.start_ns, 1)
+        bag_ns = min(max(bag_ns, self.start_ns), self.end_ns)
+        percent = 100.0 * min(done / self.total, 1.0) if self.total else 100.0 * (bag_ns - self.start_ns) / span
+        left_s = (self.end_ns - bag_ns) * 1e-9 / self.rate
+        total = f"~{self.total}" if self.estimated else str(self.total)
+        state = "paused" if paused else "playing"
+        return (f"[{state}] {done}/{total} messages {percent:5.1f} % "
+                f"t={(bag_ns - self.start_ns) * 1e-9:8.2f} s, {_clock(left_s)} left")
+
+
+def _clock(seconds: float) -> str:
+    whole = max(0, math.ceil(seconds))
+    h, rem = divmod(whole, 3600)
+    m, sec = divmod(rem, 60)
+    return f"{h}:{m:02d}:{sec:02d}" if h else f"{m}:{sec:02d}"
+
+
+def _window(source: BagSource, args: argparse.Namespace, plan: dict[str, PlayTopic]) -> tuple[int, int, int, bool]:
+    """(messages expected, first and last bag time played, whether the count is an estimate)."""
+    counts = source.topic_message_counts()
+    total = sum(counts.get(t, 0) for t in plan)
+    start = source.start_ns + int(args.start_offset * 1e9)
+    end = source.end_ns
+    if args.playback_duration is not None:
+        end = min(end, start + int(args.playback_duration * 1e9))
+    span = max(source.end_ns - source.start_ns, 1)
+    windowed = start > source.start_ns or end < source.end_ns
+    if windowed:  # without reading the bag twice, assume messages spread evenly in time
+        total = round(total * max(end - start, 0) / span)
+    return total, start, max(end, start), windowed
 
 
 class _Keys:
@@ -106,22 +237,30 @@ class _Keys:
 def run_live(args: argparse.Namespace) -> int:
     if not args.rate > 0:
         raise ParameterError(f"--rate must be > 0, got {args.rate}")
+    if not args.ack_timeout >= 0:
+        raise ParameterError(f"--ack-timeout must be >= 0 s, got {args.ack_timeout}")
     remap = _remaps(args.remap)
     import rclpy
+    from rclpy.duration import Duration
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
     source = open_bag(args.bag)
-    bag_topics = source.topics()
-    for t in args.topics or []:
-        if t not in bag_topics:
-            raise BagError(f"topic {t} is not in {args.bag}; it has {', '.join(sorted(bag_topics))}")
+    try:
+        plan = plan_topics(source, args.topics)
+    except BaseException:
+        source.close()
+        raise
+    checker = Checker(source)
     rclpy.init()
     node = rclpy.create_node("npts_roll_player")
     reliability = ReliabilityPolicy.RELIABLE if args.qos_reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
     qos = QoSProfile(depth=1000, reliability=reliability)
-    pubs = {t: node.create_publisher(message_class(ty), remap.get(t, t), qos)
-            for t, ty in bag_topics.items() if not args.topics or t in args.topics}
+    # --remap takes the bag topic (/imu:=/floor/imu) or, for a nested Imu, its message path.
+    pubs = {}
+    for t, entry in plan.items():
+        nested = str(entry.extractor.path) if entry.extractor is not None else t
+        pubs[t] = node.create_publisher(message_class(entry.published_type), remap.get(nested, remap.get(t, t)), qos)
     clock_pub = None
     if args.clock is not None:
         from rosgraph_msgs.msg import Clock
@@ -150,18 +289,29 @@ def run_live(args: argparse.Namespace) -> int:
         executor.spin_once(timeout_sec=0.05)
     if args.delay > 0:
         time.sleep(args.delay)
-    total = source.message_count
+    total, first_ns, last_ns, estimated = _window(source, args, plan)
+    meter = Progress(total, first_ns, last_ns, args.rate, estimated=estimated)
     played = 0
+    skipped: Counter[str] = Counter()
+    passes = 0
     progress = sys.stderr.isatty() and not args.no_progress
     paused = args.start_paused
     pause_started = time.monotonic()
+    unacked: list[str] = []
+    interrupted = False
+
+    def show(bag_ns: int) -> None:
+        if progress and meter.due(time.monotonic()):
+            done = played + sum(skipped.values()) - passes * total
+            print("\r" + meter.line(time.monotonic(), done, bag_ns, paused=paused), end="", file=sys.stderr, flush=True)
+
     try:
         with _Keys() as keys:
             while True:
                 wall0 = time.monotonic()
                 bag0: int | None = None
                 last_clock = 0.0
-                for topic, _ty, log_ns, raw in _schedule(source, args):
+                for topic, log_ns, raw in _schedule(source, args, plan, checker, skipped):
                     if bag0 is None:
                         bag0 = log_ns
                     while True:  # pause: the bag clock stands still, the wall clock goes on
@@ -172,10 +322,12 @@ def run_live(args: argparse.Namespace) -> int:
                         pause_started = time.monotonic()
                         executor.spin_once(timeout_sec=0.05)
                         wall0 += time.monotonic() - pause_started
+                        show(log_ns)
                     due = wall0 + (log_ns - bag0) * 1e-9 / args.rate
                     while (wait := due - time.monotonic()) > 0:
                         executor.spin_once(timeout_sec=min(wait, 0.01))
-                    pubs[topic].publish(bytes(raw))
+                        show(bag0 + int((time.monotonic() - wall0) * args.rate * 1e9))
+                    pubs[topic].publish(raw)
                     played += 1
                     if clock_pub is not None and time.monotonic() - last_clock >= 1.0 / args.clock:
                         from rosgraph_msgs.msg import Clock
@@ -186,17 +338,26 @@ def run_live(args: argparse.Namespace) -> int:
                         last_clock = time.monotonic()
                     if played % 256 == 0:
                         executor.spin_once(timeout_sec=0)
-                        if progress:
-                            print(f"\r[{'paused' if paused else 'playing'}] {played}/{total} messages "
-                                  f"t={(log_ns - source.start_ns) * 1e-9:8.2f} s", end="", file=sys.stderr)
+                    show(log_ns)
                 if not args.loop:
                     break
+                passes += 1
+            if progress:
+                meter._last = -math.inf
+                show(last_ns)
+            # Reliable subscribers acknowledge what they received: wait for that, bounded, so
+            # the tail of the bag is not lost when the process exits (DDS drops unsent samples).
+            ack_deadline = time.monotonic() + args.ack_timeout
+            for t, pub in pubs.items():
+                left = max(ack_deadline - time.monotonic(), 0.0)
+                if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+                    unacked.append(t)
             # Let the node answer the last messages before the recorder closes.
-            settle = time.monotonic() + (2.0 if sink else 0.3)
+            settle = time.monotonic() + (2.0 if sink else 0.0)
             while time.monotonic() < settle:
                 executor.spin_once(timeout_sec=0.05)
     except KeyboardInterrupt:
-        pass
+        interrupted = True
     finally:
         if progress:
             print(file=sys.stderr)
@@ -205,5 +366,27 @@ def run_live(args: argparse.Namespace) -> int:
         node.destroy_node()
         rclpy.try_shutdown()
         source.close()
-    print(f"played {played} messages from {args.bag}" + (f"; recorded {recorded} into {args.record}" if sink else ""))
-    return 0
+    print(final_report(args, played, skipped, unacked, interrupted=interrupted, recorded=recorded if sink else None))
+    return 130 if interrupted else 0
+
+
+def final_report(args: argparse.Namespace, played: int, skipped: Counter[str], unacked: list[str], *,
+                 interrupted: bool, recorded: int | None) -> str:
+    """The last line: what was published, what could not be and why, and what may not have arrived."""
+    n_skipped = sum(skipped.values())
+    parts = [f"published {played} messages from {args.bag}"]
+    if n_skipped:
+        reasons = "; ".join(f"{why}: {n}" for why, n in sorted(skipped.items()))
+        parts.append(f"{n_skipped} not publishable ({reasons})")
+    if interrupted:
+        parts.append("interrupted before the end")
+    if args.qos_reliability != "reliable":
+        parts.append("best effort: delivery is not confirmed")
+    elif unacked:
+        parts.append(f"not acknowledged within {args.ack_timeout:g} s on {', '.join(unacked)}: up to the "
+                     "last 1000 messages of each may not have arrived")
+    elif not interrupted:
+        parts.append("every reliable subscriber acknowledged all")
+    if recorded is not None:
+        parts.append(f"recorded {recorded} into {args.record}")
+    return "; ".join(parts)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from npts_roll.bags import open_bag, read_imu, write_bag
-from npts_roll.cdr import decode_message, encode_imu_batch
+from npts_roll.cdr import ImuBatch, decode_message, encode_imu_batch
 from npts_roll.replay import offline
 
 REPO = Path(__file__).resolve().parents[1]
@@ -80,3 +80,134 @@ def test_live_replay_through_the_node_records_what_offline_computes(short_bag: P
     for stamp, value in ref_npts.items():
         np.testing.assert_allclose(live_npts[stamp], value, rtol=0, atol=1e-12)
         np.testing.assert_allclose(live_patient[stamp], ref_patient[stamp], rtol=0, atol=1e-12)
+
+
+# --- nothing lost live: counted skips, acknowledged tail, nested Imus -----------------------------
+
+SUBSCRIBER = REPO / "test" / "count_subscriber.py"
+VENDOR_MSG = "std_msgs/Header header\nfloat64 temperature\nsensor_msgs/Imu imu\n"
+
+
+def _start_subscriber(topic: str, msgtype: str, expected: int, idle_s: float = 5.0) -> subprocess.Popen[str]:
+    sub = subprocess.Popen([sys.executable, str(SUBSCRIBER), topic, msgtype, str(expected), str(idle_s)],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert sub.stdout is not None
+    assert sub.stdout.readline().strip() == "ready"
+    return sub
+
+
+def _finish(sub: subprocess.Popen[str]) -> dict[str, object]:
+    import json
+
+    out, err = sub.communicate(timeout=120)
+    assert sub.returncode == 0, err
+    return json.loads(out.strip().splitlines()[-1])  # type: ignore[no-any-return]
+
+
+def _play(*args: str, timeout: float = 180) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "npts_roll.cli", "replay", *args, "--no-progress",
+                           "--wait-subscribers", "20"], capture_output=True, text=True, timeout=timeout)
+
+
+def test_live_replay_sends_every_good_message_counts_empty_ones_and_waits_for_acks(tmp_path: Path) -> None:
+    n = 2000
+    topic = f"/tail_{os.getpid()}/imu"
+    imu = _hand_imu(n)
+    raws = encode_imu_batch(imu)
+    empty = set(range(7, n, 40))  # 1 in 40 recorded with no payload at all
+    raws = [b"" if i in empty else r for i, r in enumerate(raws)]
+    bag = tmp_path / "holes"
+    with write_bag(bag, storage="mcap") as sink:
+        sink.add_topic(topic, "sensor_msgs/msg/Imu")
+        sink.write_raw_batch(topic, imu.stamp_ns, raws)
+    sub = _start_subscriber(topic, "sensor_msgs/msg/Imu", n - len(empty))
+    try:
+        play = _play(str(bag), "--rate", "1.0")
+    finally:
+        got = _finish(sub)
+    assert play.returncode == 0, play.stderr
+    good = [int(s) for i, s in enumerate(imu.stamp_ns) if i not in empty]
+    assert got["stamps"] == good  # every good message, the last ones too, in order
+    line = play.stdout.strip().splitlines()[-1]
+    assert f"published {n - len(empty)} messages" in line
+    assert f"{len(empty)} not publishable ({topic}: empty (0 bytes, no CDR header): {len(empty)})" in line
+    assert "every reliable subscriber acknowledged all" in line
+    assert play.stderr == ""
+
+
+def test_live_replay_says_what_a_stopped_subscriber_may_not_have_acknowledged(tmp_path: Path) -> None:
+    """A subscriber frozen by SIGSTOP acknowledges nothing more: the player waits its bounded time, then says so."""
+    import signal
+
+    n = 3000
+    topic = f"/stopped_{os.getpid()}/imu"
+    imu = _hand_imu(n)
+    bag = tmp_path / "plain"
+    with write_bag(bag, storage="mcap") as sink:
+        sink.add_topic(topic, "sensor_msgs/msg/Imu")
+        sink.write_raw_batch(topic, imu.stamp_ns, encode_imu_batch(imu))
+    sub = _start_subscriber(topic, "sensor_msgs/msg/Imu", n)
+    try:
+        play = subprocess.Popen([sys.executable, "-m", "npts_roll.cli", "replay", str(bag), "--rate", "1.0",
+                                 "--no-progress", "--wait-subscribers", "20", "--ack-timeout", "1.5"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert sub.stdout is not None
+        assert sub.stdout.readline().strip() == "receiving"  # playing now: freeze it mid-stream
+        sub.send_signal(signal.SIGSTOP)
+        started = time.monotonic()
+        out, err = play.communicate(timeout=120)
+        waited = time.monotonic() - started
+    finally:
+        sub.send_signal(signal.SIGCONT)
+        sub.kill()
+        sub.communicate(timeout=30)
+    assert play.returncode == 0, err
+    line = out.strip().splitlines()[-1]
+    assert f"published {n} messages" in line
+    assert f"not acknowledged within 1.5 s on {topic}" in line
+    assert "every reliable subscriber acknowledged all" not in line
+    assert waited < 3.0 + 1.5 + 10.0  # the rest of the bag, then the bounded wait (slack for a loaded machine)
+
+
+def _hand_imu(n: int) -> ImuBatch:
+    """n Imu samples at 1 kHz whose z specific force is 9.81 + i / 1000 (a ramp a test can check)."""
+    i = np.arange(n)
+    quat = np.zeros((n, 4))
+    quat[:, 3] = 1.0
+    acc = np.zeros((n, 3))
+    acc[:, 2] = 9.81 + i / 1000.0
+    return ImuBatch(stamp_ns=1_700_000_000_000_000_000 + i * 1_000_000, orientation=quat, orientation_cov=np.zeros((n, 9)),
+                    angular_velocity=np.zeros((n, 3)), angular_velocity_cov=np.zeros((n, 9)),
+                    linear_acceleration=acc, linear_acceleration_cov=np.zeros((n, 9)), frame_id="floor_imu")
+
+
+def test_live_replay_publishes_an_imu_nested_in_a_vendor_message_as_sensor_msgs_imu(tmp_path: Path) -> None:
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    store.register(get_types_from_msg(VENDOR_MSG, "vendor_msgs/msg/ImuStamped"))
+    t = store.types
+    n = 500
+    bag = tmp_path / "vendor"
+    src_topic = f"/vendor_{os.getpid()}/imu"
+    dst_topic = f"/floor_{os.getpid()}/imu"
+    with write_bag(bag, storage="mcap") as sink:
+        sink.add_topic(src_topic, "vendor_msgs/msg/ImuStamped", typestore=store)
+        for i in range(n):
+            stamp = t["builtin_interfaces/msg/Time"](1_700_000_000, i * 2_000_000)
+            inner = t["sensor_msgs/msg/Imu"](
+                t["std_msgs/msg/Header"](stamp, "floor_imu"), t["geometry_msgs/msg/Quaternion"](0.0, 0.0, 0.0, 1.0),
+                np.zeros(9), t["geometry_msgs/msg/Vector3"](0.0, 0.0, 0.0), np.zeros(9),
+                t["geometry_msgs/msg/Vector3"](0.0, 0.0, 9.81 + i / 100.0), np.zeros(9))
+            outer = t["vendor_msgs/msg/ImuStamped"](t["std_msgs/msg/Header"](stamp, "vendor"), 21.5, inner)
+            sink.write_raw(src_topic, 1_700_000_000_000_000_000 + i * 2_000_000,
+                           bytes(store.serialize_cdr(outer, "vendor_msgs/msg/ImuStamped")))
+    sub = _start_subscriber(dst_topic, "sensor_msgs/msg/Imu", n)
+    try:
+        play = _play(str(bag), "--rate", "2.0", "--topics", f"{src_topic}.imu", "--remap", f"{src_topic}:={dst_topic}")
+    finally:
+        got = _finish(sub)
+    assert play.returncode == 0, play.stderr
+    assert got["count"] == n
+    np.testing.assert_allclose(got["z"], 9.81 + np.arange(n) / 100.0, rtol=0, atol=1e-12)
+    assert got["stamps"] == [1_700_000_000_000_000_000 + i * 2_000_000 for i in range(n)]

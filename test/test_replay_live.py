@@ -169,14 +169,14 @@ def test_live_replay_says_what_a_stopped_subscriber_may_not_have_acknowledged(tm
     assert waited < 3.0 + 1.5 + 10.0  # the rest of the bag, then the bounded wait (slack for a loaded machine)
 
 
-def _hand_imu(n: int) -> ImuBatch:
-    """n Imu samples at 1 kHz whose z specific force is 9.81 + i / 1000 (a ramp a test can check)."""
+def _hand_imu(n: int, period_ns: int = 1_000_000) -> ImuBatch:
+    """n Imu samples (1 kHz by default) whose z specific force is 9.81 + i / 1000 (a ramp a test can check)."""
     i = np.arange(n)
     quat = np.zeros((n, 4))
     quat[:, 3] = 1.0
     acc = np.zeros((n, 3))
     acc[:, 2] = 9.81 + i / 1000.0
-    return ImuBatch(stamp_ns=1_700_000_000_000_000_000 + i * 1_000_000, orientation=quat, orientation_cov=np.zeros((n, 9)),
+    return ImuBatch(stamp_ns=1_700_000_000_000_000_000 + i * period_ns, orientation=quat, orientation_cov=np.zeros((n, 9)),
                     angular_velocity=np.zeros((n, 3)), angular_velocity_cov=np.zeros((n, 9)),
                     linear_acceleration=acc, linear_acceleration_cov=np.zeros((n, 9)), frame_id="floor_imu")
 
@@ -211,3 +211,57 @@ def test_live_replay_publishes_an_imu_nested_in_a_vendor_message_as_sensor_msgs_
     assert got["count"] == n
     np.testing.assert_allclose(got["z"], 9.81 + np.arange(n) / 100.0, rtol=0, atol=1e-12)
     assert got["stamps"] == [1_700_000_000_000_000_000 + i * 2_000_000 for i in range(n)]
+
+
+def test_progress_line_counts_percent_bag_time_and_time_left_by_hand() -> None:
+    from npts_roll.player import Progress
+
+    bar = Progress(100, 0, 10_000_000_000, 2.0)
+    assert bar.due(0.0)
+    # 25 of 100 messages, bag clock at 2.5 s of 10 s, played at 2x: (10 - 2.5) / 2 = 3.75 s left.
+    assert bar.line(0.0, 25, 2_500_000_000) == "[playing] 25/100 messages  25.0 % t=    2.50 s, 0:04 left"
+    assert not bar.due(0.2) and bar.due(0.25)  # at least four lines a second, whatever the rate
+    slow = Progress(11865, 0, 395_000_000_000, 1.0, estimated=True)
+    assert slow.line(1.0, 0, 0, paused=True) == "[paused] 0/~11865 messages   0.0 % t=    0.00 s, 6:35 left"
+
+
+def test_live_progress_counts_only_the_played_topic_and_moves_twice_a_second(tmp_path: Path) -> None:
+    """Like the Husky bag: a 30 Hz IMU among a busier topic; the bar must count the IMU alone."""
+    import pty
+    import re
+
+    bag = tmp_path / "two"
+    imu = _hand_imu(120, period_ns=33_333_333)  # 30 Hz for 4 s
+    fast = _hand_imu(1200, period_ns=3_333_333)  # 300 Hz over the same 4 s
+    with write_bag(bag, storage="mcap") as sink:
+        sink.add_topic("/imu/data", "sensor_msgs/msg/Imu")
+        sink.add_topic("/busy", "sensor_msgs/msg/Imu")
+        sink.write_raw_batch("/imu/data", imu.stamp_ns, encode_imu_batch(imu))
+        sink.write_raw_batch("/busy", fast.stamp_ns, encode_imu_batch(fast))
+    master, slave = pty.openpty()
+    play = subprocess.Popen([sys.executable, "-m", "npts_roll.cli", "replay", str(bag), "--topics", "/imu/data",
+                             "--wait-subscribers", "0", "--remap", f"/imu/data:=/progress_{os.getpid()}/imu"],
+                            stdout=subprocess.PIPE, stderr=slave, text=True)
+    os.close(slave)
+    chunks: list[bytes] = []
+    while True:
+        try:
+            data = os.read(master, 4096)
+        except OSError:  # the pty closes when the player exits
+            break
+        if not data:
+            break
+        chunks.append(data)
+    out, _ = play.communicate(timeout=60)
+    os.close(master)
+    assert play.returncode == 0
+    lines = [ln for ln in b"".join(chunks).decode().replace("\n", "\r").split("\r") if "messages" in ln]
+    assert lines, b"".join(chunks)
+    totals = {re.search(r"/(\S+) messages", ln).group(1) for ln in lines}  # type: ignore[union-attr]
+    assert totals == {"120"}  # the played topic only, not 120 + 1200
+    # 4 s of bag at 1x: at two lines a second at least 8 (less a little start-up slack).
+    assert len(lines) >= 7, lines
+    assert "100.0 %" in lines[-1] and "0:00 left" in lines[-1] and "120/120" in lines[-1]
+    assert "0:04 left" in lines[0] or "0:03 left" in lines[0]
+    assert re.search(r" \d+\.\d % ", lines[len(lines) // 2])
+    assert "published 120 messages" in out

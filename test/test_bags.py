@@ -580,3 +580,177 @@ def test_rosbag2_written_bare_files_read_as_their_index_states(rel: str) -> None
         assert sum(counts.values()) == source.message_count
         if path.parent.joinpath("metadata.yaml").is_file():
             assert counts == {k: v for k, v in _metadata_counts(path.parent).items() if k in counts}
+
+
+# --- an Imu nested in a vendor message -----------------------------------------------------------
+
+VENDOR_IMU = "std_msgs/Header header\nfloat64 temperature\nsensor_msgs/Imu imu\n"
+VENDOR_OUTER = "std_msgs/Header header\nfloat64 speed\nvendor_msgs/ImuStamped data\n"
+N_NESTED = 50
+
+
+def _vendor_store() -> Any:
+    """A type store of the writer's own: the reader never sees it, only the bag's definitions."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    store.register(get_types_from_msg(VENDOR_IMU, "vendor_msgs/msg/ImuStamped"))
+    store.register(get_types_from_msg(VENDOR_OUTER, "vendor_msgs/msg/Outer"))
+    return store
+
+
+def _vendor_messages(store: Any, *, two_deep: bool, n: int = N_NESTED, period_ns: int = 10_000_000) -> list[tuple[int, bytes]]:
+    """(log time, CDR) of n wrappers (100 Hz by default); message i holds az = 9.81 + i / 100, gx = i / 1000."""
+    t = store.types
+    out = []
+    for i in range(n):
+        stamp = t["builtin_interfaces/msg/Time"](*divmod(1_700_000_000_000_000_000 + i * period_ns, 1_000_000_000))
+        imu = t["sensor_msgs/msg/Imu"](
+            t["std_msgs/msg/Header"](stamp, "floor_imu"), t["geometry_msgs/msg/Quaternion"](0.0, 0.0, 0.0, 1.0),
+            np.zeros(9), t["geometry_msgs/msg/Vector3"](i / 1000.0, 0.0, 0.0), np.zeros(9),
+            t["geometry_msgs/msg/Vector3"](0.0, 0.0, 9.81 + (i % 1000) / 100.0), np.zeros(9))
+        msg = t["vendor_msgs/msg/ImuStamped"](t["std_msgs/msg/Header"](stamp, "vendor_frame"), 21.5, imu)
+        msgtype = "vendor_msgs/msg/ImuStamped"
+        if two_deep:
+            msg = t["vendor_msgs/msg/Outer"](t["std_msgs/msg/Header"](stamp, "outer"), 3.5, msg)
+            msgtype = "vendor_msgs/msg/Outer"
+        out.append((T0_NS + i * period_ns, bytes(store.serialize_cdr(msg, msgtype))))
+    return out
+
+
+def _write_vendor_bag(
+    path: Path, storage: str, *, two_deep: bool = False, n: int = N_NESTED, period_ns: int = 10_000_000
+) -> Path:
+    store = _vendor_store()
+    msgtype = "vendor_msgs/msg/Outer" if two_deep else "vendor_msgs/msg/ImuStamped"
+    messages = _vendor_messages(store, two_deep=two_deep, n=n, period_ns=period_ns)
+    if storage == "ros1":
+        out = path.with_suffix(".bag")
+        bags.write_ros1_bag(out, {"/vendor/imu": msgtype, "/status": STRING},
+                            [("/vendor/imu", t, raw) for t, raw in messages] + [("/status", T0_NS, _string_raw("up"))],
+                            extra_types={"vendor_msgs/msg/ImuStamped": VENDOR_IMU, "vendor_msgs/msg/Outer": VENDOR_OUTER})
+        return out
+    with bags.write_bag(path, storage=storage) as sink:  # type: ignore[arg-type]
+        sink.add_topic("/vendor/imu", msgtype, typestore=store)
+        sink.add_topic("/status", STRING)
+        for t, raw in messages:
+            sink.write_raw("/vendor/imu", t, raw)
+        sink.write_raw("/status", T0_NS, _string_raw("up"))
+    return path
+
+
+@pytest.mark.parametrize("two_deep", [False, True], ids=["one-deep", "two-deep"])
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3", "ros1"])
+def test_an_imu_nested_in_a_vendor_message_is_read_by_message_path_with_the_bags_own_types(
+    tmp_path: Path, storage: str, two_deep: bool
+) -> None:
+    bag = _write_vendor_bag(tmp_path / "vendor", storage, two_deep=two_deep)
+    path = "/vendor/imu.data.imu" if two_deep else "/vendor/imu.imu"
+    assert "vendor_msgs/msg/ImuStamped" not in cdr.jazzy_typestore().fielddefs  # nothing installed
+    with bags.open_bag(bag) as source:
+        assert bags.find_imu_topic(source) == path  # no plain Imu topic: the one nested Imu is found
+        named = bags.read_imu(source, path)
+        found = bags.read_imu(source)
+    for read in (named, found):
+        assert read.topic == path
+        assert read.n_read == N_NESTED and read.n_rejected == 0
+        i = np.arange(N_NESTED)
+        assert_array_equal(read.imu.stamp_ns, T0_NS + i * 10_000_000)
+        assert_array_equal(read.imu.linear_acceleration, np.column_stack([0 * i, 0 * i, 9.81 + i / 100.0]))
+        assert_array_equal(read.imu.angular_velocity[:, 0], i / 1000.0)
+        assert_array_equal(read.imu.orientation, np.tile([0.0, 0.0, 0.0, 1.0], (N_NESTED, 1)))
+        assert read.imu.frame_id == "floor_imu"  # the inner header, not the wrapper's
+
+
+@pytest.mark.parametrize(
+    ("path", "fragment"),
+    [
+        ("/vendor/imu", "carries vendor_msgs/msg/ImuStamped, not sensor_msgs/msg/Imu; the Imu inside it is at /vendor/imu.imu"),
+        ("/vendor/imu.header", "is a std_msgs/msg/Header, not a sensor_msgs/msg/Imu"),
+        ("/vendor/imu.imux", "has no field 'imux'; its fields: header, temperature, imu"),
+        ("/vendor/imu.temperature", "is not a message field"),
+        ("/vendor/imu.", "is not a message path"),
+        ("/nowhere.imu", "has no topic /nowhere"),
+    ],
+)
+def test_a_wrong_message_path_is_refused_with_what_is_there(tmp_path: Path, path: str, fragment: str) -> None:
+    bag = _write_vendor_bag(tmp_path / "vendor", "mcap")
+    with bags.open_bag(bag) as source, pytest.raises(BagError) as err:
+        bags.read_imu(source, path)
+    assert fragment in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+def test_several_nested_imus_and_no_plain_one_must_be_named(tmp_path: Path) -> None:
+    store = _vendor_store()
+    messages = _vendor_messages(store, two_deep=False)
+    with bags.write_bag(tmp_path / "two", storage="mcap") as sink:
+        for topic in ("/left/imu", "/right/imu"):
+            sink.add_topic(topic, "vendor_msgs/msg/ImuStamped", typestore=store)
+            sink.write_raw(topic, messages[0][0], messages[0][1])
+    with bags.open_bag(tmp_path / "two") as source:
+        with pytest.raises(BagError, match=r"several nested ones \(/left/imu\.imu, /right/imu\.imu\); name one"):
+            bags.find_imu_topic(source)
+        assert bags.read_imu(source, "/right/imu.imu").n_accepted == 1
+
+
+def test_a_broken_wrapper_message_is_counted_with_its_reason(tmp_path: Path) -> None:
+    store = _vendor_store()
+    messages = _vendor_messages(store, two_deep=False)
+    messages[3] = (messages[3][0], messages[3][1][:40])  # cut short inside the nested Imu
+    with bags.write_bag(tmp_path / "cut", storage="sqlite3") as sink:
+        sink.add_topic("/vendor/imu", "vendor_msgs/msg/ImuStamped", typestore=store)
+        for t, raw in messages:
+            sink.write_raw("/vendor/imu", t, raw)
+    with bags.open_bag(tmp_path / "cut") as source:
+        read = bags.read_imu(source, "/vendor/imu.imu")
+    assert read.n_read == N_NESTED and read.n_accepted == N_NESTED - 1
+    assert [r.index for r in read.rejected] == [3]
+    assert read.rejected[0].reason.startswith("cannot decode vendor_msgs/msg/ImuStamped")
+
+
+# --- the real robot recordings (test/data/real/PROVENANCE.md) -----------------------------------
+
+REAL = Path(__file__).resolve().parent / "data" / "real"
+
+
+@pytest.mark.parametrize(
+    ("name", "topics", "imu_count", "rate_hz", "frame", "up_axis"),
+    [
+        ("test1.bag", {"/imu/data": 11865, "/husky_velocity_controller/odom": 3952, "/fix": 989}, 11865, 30.0, "imu_link", 1),
+        ("test2.bag", {"/imu/data": 3061, "/jackal_velocity_controller/odom": 3060}, 3061, 50.0, "base_link", 2),
+    ],
+)
+def test_the_real_ros1_bags_read_as_their_provenance_says(
+    name: str, topics: dict[str, int], imu_count: int, rate_hz: float, frame: str, up_axis: int
+) -> None:
+    with bags.open_bag(REAL / name) as source:
+        assert source.storage == "rosbag1"
+        assert source.topic_message_counts() == topics
+        assert bags.find_imu_topic(source) == "/imu/data"
+        read = bags.read_imu(source)
+        odom = next(t for t in topics if t.endswith("/odom"))
+        n_odom = sum(1 for _ in bags.iter_raw(source, [odom]))
+    assert read.n_read == read.n_accepted == imu_count and n_odom == topics[odom]
+    steps_s = np.diff(read.imu.stamp_ns) * 1e-9
+    assert abs(1.0 / np.median(steps_s) - rate_hz) < 0.1  # PROVENANCE: ~30 Hz and ~50 Hz
+    assert read.imu.frame_id == frame
+    # Gravity (specific force, +g up) on +y for the Husky's IMU on its side, on +z for the Jackal.
+    mean = read.imu.linear_acceleration.mean(axis=0)
+    assert abs(mean[up_axis] - 9.8) < 0.2 and np.all(np.abs(np.delete(mean, up_axis)) < 0.5)
+
+
+def test_offline_replay_of_a_nested_imu_names_it_in_the_summary(tmp_path: Path) -> None:
+    import json
+    import subprocess
+    import sys
+
+    bag = _write_vendor_bag(tmp_path / "vendor", "ros1", two_deep=True, n=2500, period_ns=2_500_000)  # 400 Hz
+    for k, extra in enumerate([[], ["--topic", "/vendor/imu.data.imu"]]):
+        out = tmp_path / f"out{k}"
+        run = subprocess.run([sys.executable, "-m", "npts_roll.cli", "replay", str(bag), "--offline", "--no-plot",
+                              "--out", str(out), *extra], capture_output=True, text=True, timeout=300)
+        assert run.returncode == 0, run.stderr
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["topic"] == "/vendor/imu.data.imu"
+        assert summary["messages_read"] == summary["answered"] == 2500

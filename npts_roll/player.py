@@ -26,6 +26,7 @@ from typing import Any
 from . import topics
 from .bags import BagSource, ImuExtractor, open_bag, parse_message_path, resolve_imu_path, write_bag
 from .cdr import IMU_MSGTYPE, decode_imu_message
+from .csvio import is_csv
 from .errors import BagError, ParameterError
 
 #: The node's outputs that ``--record`` takes: every topic of the contract but its input.
@@ -239,6 +240,9 @@ def run_live(args: argparse.Namespace) -> int:
         raise ParameterError(f"--rate must be > 0, got {args.rate}")
     if not args.ack_timeout >= 0:
         raise ParameterError(f"--ack-timeout must be >= 0 s, got {args.ack_timeout}")
+    if is_csv(args.bag):
+        raise ParameterError(f"{args.bag} is a CSV recording: replay it with --offline, or make a bag for live "
+                             f"replay with `npts-roll make-bag --from-csv {args.bag} OUT`")
     remap = _remaps(args.remap)
     import rclpy
     from rclpy.duration import Duration

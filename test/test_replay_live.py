@@ -104,9 +104,9 @@ def _finish(sub: subprocess.Popen[str]) -> dict[str, object]:
     return json.loads(out.strip().splitlines()[-1])  # type: ignore[no-any-return]
 
 
-def _play(*args: str, timeout: float = 180) -> subprocess.CompletedProcess[str]:
+def _play(*args: str, timeout: float = 180, wait_s: float = 20) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "npts_roll.cli", "replay", *args, "--no-progress",
-                           "--wait-subscribers", "20"], capture_output=True, text=True, timeout=timeout)
+                           "--wait-subscribers", str(wait_s)], capture_output=True, text=True, timeout=timeout)
 
 
 def test_live_replay_sends_every_good_message_counts_empty_ones_and_waits_for_acks(tmp_path: Path) -> None:
@@ -265,3 +265,32 @@ def test_live_progress_counts_only_the_played_topic_and_moves_twice_a_second(tmp
     assert "0:04 left" in lines[0] or "0:03 left" in lines[0]
     assert re.search(r" \d+\.\d % ", lines[len(lines) // 2])
     assert "published 120 messages" in out
+
+
+REAL = REPO / "test" / "data" / "real"
+
+
+def test_live_replay_of_the_real_jackal_bag_publishes_every_message_of_its_window(tmp_path: Path) -> None:
+    """ROS 1 messages (Imu and nav_msgs/Odometry) converted and checked; none refused, none lost."""
+    from npts_roll.bags import iter_raw
+
+    with open_bag(REAL / "test2.bag") as src:
+        start = src.start_ns
+        expected = sum(1 for m in iter_raw(src) if m.log_time_ns <= start + 2_000_000_000)
+    assert 190 <= expected <= 210  # PROVENANCE: 50 Hz Imu and 50 Hz odometry, 2 s
+    ns = f"/jackal_{os.getpid()}"
+    play = _play(str(REAL / "test2.bag"), "--playback-duration", "2", "--rate", "2", "--ack-timeout", "2",
+                 "--remap", f"/imu/data:={ns}/imu", f"/jackal_velocity_controller/odom:={ns}/odom", wait_s=0)
+    assert play.returncode == 0, play.stderr
+    line = play.stdout.strip().splitlines()[-1]
+    assert line.startswith(f"published {expected} messages from ")
+    assert "not publishable" not in line
+
+
+def test_live_replay_of_a_csv_says_how_to_make_it_a_bag(tmp_path: Path) -> None:
+    path = tmp_path / "rec.csv"
+    path.write_text("t,ax,ay,az\n0,0,0,9.81\n")
+    run = subprocess.run([sys.executable, "-m", "npts_roll.cli", "replay", str(path)],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2 and run.stderr.count("\n") == 1
+    assert f"make-bag --from-csv {path} OUT" in run.stderr

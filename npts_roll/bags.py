@@ -670,7 +670,7 @@ def resolve_imu_path(source: BagSource, topic: str | None = None) -> ImuPath:
                 f"({', '.join(map(str, nested))}); name one with --topic"
             )
             raise BagError(msg)
-        msg = f"bag {source.path} has no {IMU_MSGTYPE} topic, plain or nested; topics present: {listing}"
+        msg = f"bag {source.path} has no {IMU_MSGTYPE} topic; topics present: {listing} (none holds a nested Imu)"
         raise BagError(msg)
     if DEFAULT_IMU_TOPIC in imu_topics:
         return ImuPath(DEFAULT_IMU_TOPIC)

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from . import topics
-from .bags import BagSource, ImuExtractor, open_bag, parse_message_path, resolve_imu_path, write_bag
+from .bags import BagSource, ImuExtractor, nested_imu_fields, open_bag, parse_message_path, resolve_imu_path, write_bag
 from .cdr import IMU_MSGTYPE, decode_imu_message
 from .csvio import is_csv
 from .errors import BagError, ParameterError
@@ -101,6 +101,17 @@ def plan_topics(source: BagSource, selected: list[str] | None) -> dict[str, Play
         else:
             plan[name] = PlayTopic(name, present[name])
     return plan
+
+
+def _publishable_class(source: BagSource, topic: str, entry: PlayTopic) -> Any:
+    """The rclpy class to publish ``entry`` with; a vendor type is refused with its nested Imu named."""
+    try:
+        return message_class(entry.published_type)
+    except BagError as err:
+        paths = [f"{topic}.{'.'.join(f)}" for f in nested_imu_fields(source.typestore().fielddefs, entry.published_type)]
+        if not paths:
+            raise
+        raise BagError(f"{err}; to play the sensor_msgs/Imu inside it, give --topics {' '.join(paths)}") from None
 
 
 class Checker:
@@ -252,6 +263,7 @@ def run_live(args: argparse.Namespace) -> int:
     source = open_bag(args.bag)
     try:
         plan = plan_topics(source, args.topics)
+        classes = {t: _publishable_class(source, t, entry) for t, entry in plan.items()}
     except BaseException:
         source.close()
         raise
@@ -264,7 +276,7 @@ def run_live(args: argparse.Namespace) -> int:
     pubs = {}
     for t, entry in plan.items():
         nested = str(entry.extractor.path) if entry.extractor is not None else t
-        pubs[t] = node.create_publisher(message_class(entry.published_type), remap.get(nested, remap.get(t, t)), qos)
+        pubs[t] = node.create_publisher(classes[t], remap.get(nested, remap.get(t, t)), qos)
     clock_pub = None
     if args.clock is not None:
         from rosgraph_msgs.msg import Clock

@@ -19,6 +19,7 @@ Nothing is lost: every message read is either answered or counted as rejected, b
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import time
 import warnings
@@ -141,11 +142,13 @@ def _offline(
     config = WelchConfig.matlab(fs_hz)
     if len(pred) < config.nperseg:
         raise BagError(f"{bag}: {len(pred)} samples are fewer than one {config.nperseg}-point Welch segment")
-    with warnings.catch_warnings(), np.errstate(all="ignore"):
-        # A channel that was not measured is zeros: its spectra and metrics warn (log of zero,
-        # 0/0) and are nulled below, so those warnings say nothing the summary does not.
+    with contextlib.ExitStack() as quiet:
         if not channels.complete:
-            warnings.simplefilter("ignore")
+            # Channels not measured are zeros; numpy's arithmetic warnings on them (0/0, log of 0)
+            # would describe numbers that are nulled below. Only those are silenced.
+            quiet.enter_context(warnings.catch_warnings())
+            warnings.simplefilter("ignore", RuntimeWarning)
+            quiet.enter_context(np.errstate(all="ignore"))
         spectra = prediction_spectra(pred, config)
         measured = body_spectra(bodies.get(NPTS_TOPIC), bodies.get(PATIENT_TOPIC), config) if bodies else {}
         exposure = _exposure(pred, fs_hz)

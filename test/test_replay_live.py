@@ -294,3 +294,19 @@ def test_live_replay_of_a_csv_says_how_to_make_it_a_bag(tmp_path: Path) -> None:
                          capture_output=True, text=True, timeout=120)
     assert run.returncode == 2 and run.stderr.count("\n") == 1
     assert f"make-bag --from-csv {path} OUT" in run.stderr
+
+
+def test_live_replay_of_a_vendor_topic_names_the_nested_imu_to_play(tmp_path: Path) -> None:
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    store.register(get_types_from_msg(VENDOR_MSG, "vendor_msgs/msg/ImuStamped"))
+    bag = tmp_path / "vendor"
+    with write_bag(bag, storage="sqlite3") as sink:
+        sink.add_topic("/vendor/imu", "vendor_msgs/msg/ImuStamped", typestore=store)
+        sink.write_raw("/vendor/imu", 1_700_000_000_000_000_000, b"\x00\x01\x00\x00" + bytes(400))  # refused before reading
+    run = subprocess.run([sys.executable, "-m", "npts_roll.cli", "replay", str(bag), "--wait-subscribers", "0"],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2 and run.stderr.count("\n") == 1, run.stderr
+    assert "vendor_msgs/msg/ImuStamped is not installed" in run.stderr
+    assert "give --topics /vendor/imu.imu" in run.stderr

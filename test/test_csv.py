@@ -227,3 +227,16 @@ def test_an_imu_declaring_no_gyro_in_its_covariance_is_not_measured(tmp_path: Pa
     summary = offline(tmp_path / "bag", tmp_path / "out", plot=False)
     _assert_no_roll_outputs(summary)
     assert "angular_velocity_covariance[0] == -1" in summary["measured_channels"]["reasons"]["roll"]  # type: ignore[index]
+
+
+def test_make_bag_from_csv_takes_the_unit_and_rate_options(tmp_path: Path) -> None:
+    path = _write(tmp_path / "g.csv", "acc_x,acc_y,acc_z,gyro_x,gyro_y,gyro_z", [[0, 0, 1, 90, 0, 0], [0, 0.5, 1, 0, 0, -180]])
+    run = cli("make-bag", "--from-csv", str(path), str(tmp_path / "bag"), "--accel-unit", "g", "--gyro-unit", "deg/s",
+              "--sample-rate", "50")
+    assert run.returncode == 0, run.stderr
+    with open_bag(tmp_path / "bag") as src:
+        imu = read_imu(src).imu
+    assert_array_equal(imu.stamp_ns, [0, 20_000_000])  # 50 Hz
+    assert_allclose(imu.linear_acceleration, [[0, 0, 9.80665], [0, 4.903325, 9.80665]], rtol=0, atol=1e-12)
+    assert_allclose(imu.angular_velocity, [[math.pi / 2, 0, 0], [0, 0, -math.pi]], rtol=0, atol=1e-12)
+    assert_array_equal(imu.angular_velocity_cov[:, 0], [0, 0])  # the gyro was measured

@@ -50,15 +50,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
-import inspect
 import math
 import os
-import re
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -89,13 +86,12 @@ from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from . import cdr, topics
-from .conditioning import ConditioningConfig
 from .errors import NptsRollError, ParameterError
-from .integrate import TABLEAUX, IntegratorConfig
 from .monitoring import Monitor
-from .params import ROS_PREFIX, RollParams
+from .params import ROS_PREFIX
 from .pipeline import N_COLS, Counters, Pipeline, Predictions
-from .spectra import Spectrum, WelchConfig
+from .settings import ParamSpec, Settings, check_values, field_docs, load_values, parameter_specs, parse_value
+from .spectra import Spectrum
 
 if TYPE_CHECKING:
     from .monitor import MonitorView
@@ -104,233 +100,19 @@ NS_PER_S = 1_000_000_000
 
 # --- parameters ----------------------------------------------------------------------------------
 
-
-@dataclass(frozen=True)
-class ParamSpec:
-    """One declared parameter: name, default (its type is the parameter's), descriptor fields."""
-
-    name: str
-    default: Any
-    description: str
-    read_only: bool = False
-    float_range: tuple[float, float] | None = None
-    int_range: tuple[int, int] | None = None
-
-    def descriptor(self) -> ParameterDescriptor:
-        d = ParameterDescriptor(name=self.name, description=self.description, read_only=self.read_only)
-        if self.float_range is not None:
-            d.floating_point_range = [FloatingPointRange(from_value=self.float_range[0], to_value=self.float_range[1])]
-        if self.int_range is not None:
-            d.integer_range = [IntegerRange(from_value=self.int_range[0], to_value=self.int_range[1], step=1)]
-        return d
+# Names kept for callers of this module; the definitions are pure and live in npts_roll.settings.
+NodeSettings = Settings
+_field_docs = field_docs
 
 
-def _field_docs(cls: type) -> dict[str, str]:
-    """Field descriptions of a dataclass: its ``#:`` comments or its numpydoc Attributes section.
-
-    Read from the source, so a field added to the core later is described without touching this
-    module; consecutive fields under one comment share it.
-    """
-    docs: dict[str, str] = {}
-    try:
-        source = inspect.getsource(cls)
-    except (OSError, TypeError):  # pragma: no cover - frozen or source-less installs
-        source = ""
-    pending: list[str] = []
-    last = ""
-    for line in source.splitlines():
-        text = line.strip()
-        if text.startswith("#:"):
-            pending.append(text[2:].strip())
-            continue
-        match = re.match(r"^(\w+)\s*:\s*[\w\[\]|. ]+(=|$)", text)
-        if match and not text.startswith(("def ", "return")):
-            if pending:
-                last = " ".join(pending)
-            docs[match.group(1)] = last if (pending or last) else ""
-        else:
-            last = ""
-        pending = []
-    attrs = re.search(r"Attributes\n-+\n(.*?)(?:\n\S[^\n]*\n-+\n|\Z)", inspect.getdoc(cls) or "", re.S)
-    if attrs:
-        current = ""
-        for line in attrs.group(1).splitlines():
-            if re.match(r"^\w+:?$", line):
-                current = line.rstrip(":")
-                docs[current] = ""
-            elif current and line.startswith(" "):
-                docs[current] = (docs[current] + " " + line.strip()).strip()
-    return {k: re.sub(r":\w+:`~?([^`]+)`", r"\1", v).replace("``", "") for k, v in docs.items() if v}
-
-
-_NODE_DOCS = {
-    "dt_s": "Largest integrator step [s]; each sample interval is split into equal sub-steps no longer than this.",
-    "integrator_scheme": f"Explicit Runge-Kutta scheme: {', '.join(TABLEAUX)}.",
-    "imu_rate_hz": "Nominal IMU rate [Hz] for spectra and metrics; 0 estimates it from the first stamps.",
-    "psd_rate_hz": "Rate of the psd/* and vibration/patient messages [Hz].",
-    "iso.exposure_duration_s": "Daily exposure the record stands for in the ISO 2631-1 Annex B comparison [s]; "
-    "0 uses the measured duration.",
-    "max_lag_s": "Drop (and count) a sample arriving this much later than the recent best arrival-minus-stamp "
-    "offset [s]; 0 never drops.",
-    "npts_frame_id": "frame_id of npts/accel and npts/state (the NPTS centre of mass, FLU).",
-    "patient_frame_id": "frame_id of patient/accel (the patient, FLU).",
-    "imu_qos_reliability": "floor/imu reliability: best_effort (sensor data) or reliable (lossless bag replay).",
-    "imu_qos_depth": "floor/imu KEEP_LAST queue depth [messages]; older samples are dropped by the middleware.",
-    "output_qos_reliability": "Reliability of every output (reliable or best_effort).",
-    "output_qos_depth": "KEEP_LAST depth of npts/accel, patient/accel, npts/state [messages].",
-}
-
-#: WelchConfig fields that are not parameters (fs comes from imu_rate_hz or the stamps).
-_WELCH_SKIP = ("fs_hz",)
-_WELCH_TEMPLATE = WelchConfig(fs_hz=1000.0)
-#: Placeholder rate to validate the Welch settings while the rate is still to be estimated.
-_FS_PLACEHOLDER_HZ = 1000.0
-
-
-def _ros_value(value: Any) -> Any:
-    if isinstance(value, tuple):
-        return ",".join(str(v) for v in value)
-    return value
-
-
-def parameter_specs() -> list[ParamSpec]:
-    """Every parameter of the node, in declaration order, with its default."""
-    specs: list[ParamSpec] = []
-    docs = _field_docs(RollParams)
-    for f in dataclasses.fields(RollParams):
-        specs.append(ParamSpec(ROS_PREFIX + f.name, float(f.default), f"Model: {docs.get(f.name, f.name)}"))  # type: ignore[arg-type]
-    defaults = IntegratorConfig()
-    specs.append(ParamSpec("dt_s", defaults.dt_s, _NODE_DOCS["dt_s"], float_range=(1e-6, 0.02)))
-    specs.append(ParamSpec("integrator_scheme", defaults.scheme, _NODE_DOCS["integrator_scheme"]))
-    docs = _field_docs(ConditioningConfig)
-    cond = ConditioningConfig()
-    for f in dataclasses.fields(ConditioningConfig):
-        value = getattr(cond, f.name)
-        rng = None
-        if f.name.startswith("mount_") and f.name.endswith("_rad"):
-            rng = (-2.0 * math.pi, 2.0 * math.pi)
-        elif f.name == "highpass_hz":
-            rng = (0.001, 1.0)
-        specs.append(ParamSpec(f"conditioning.{f.name}", value, f"Conditioning: {docs.get(f.name, f.name)}",
-                               float_range=rng))
-    docs = _field_docs(WelchConfig)
-    for f in dataclasses.fields(WelchConfig):
-        if not f.init or f.name in _WELCH_SKIP:
-            continue
-        value = _ros_value(getattr(_WELCH_TEMPLATE, f.name))
-        text = docs.get(f.name, f.name)
-        if f.name == "window":
-            text += " Written as a name (hamming) or name,arg (kaiser,8)."
-        specs.append(ParamSpec(f"psd.{f.name}", value, f"Spectra (Welch): {text}", read_only=True,
-                               int_range=(0 if f.name == "noverlap" else 1, 1 << 20)
-                               if isinstance(value, int) and not isinstance(value, bool) else None))
-    specs += [
-        ParamSpec("psd_rate_hz", 1.0, _NODE_DOCS["psd_rate_hz"], float_range=(0.01, 50.0)),
-        ParamSpec("imu_rate_hz", 0.0, _NODE_DOCS["imu_rate_hz"], read_only=True, float_range=(0.0, 100000.0)),
-        ParamSpec("iso.exposure_duration_s", 0.0, _NODE_DOCS["iso.exposure_duration_s"], read_only=True,
-                  float_range=(0.0, 86400.0 * 7)),
-        ParamSpec("max_lag_s", 0.5, _NODE_DOCS["max_lag_s"], float_range=(0.0, 60.0)),
-        ParamSpec("npts_frame_id", topics.NPTS_FRAME, _NODE_DOCS["npts_frame_id"]),
-        ParamSpec("patient_frame_id", topics.PATIENT_FRAME, _NODE_DOCS["patient_frame_id"]),
-        ParamSpec("imu_qos_reliability", topics.IMU_QOS.reliability, _NODE_DOCS["imu_qos_reliability"], read_only=True),
-        ParamSpec("imu_qos_depth", topics.IMU_QOS.depth, _NODE_DOCS["imu_qos_depth"], read_only=True,
-                  int_range=(1, 100_000)),
-        ParamSpec("output_qos_reliability", topics.OUTPUT_QOS.reliability, _NODE_DOCS["output_qos_reliability"],
-                  read_only=True),
-        ParamSpec("output_qos_depth", topics.OUTPUT_QOS.depth, _NODE_DOCS["output_qos_depth"], read_only=True,
-                  int_range=(1, 100_000)),
-    ]
-    return specs
-
-
-def _window_spec(text: str) -> str | tuple[str | float, ...]:
-    parts = [p.strip() for p in str(text).split(",")]
-    if len(parts) == 1:
-        return parts[0]
-    args: list[str | float] = [parts[0]]
-    for p in parts[1:]:
-        try:
-            args.append(float(p))
-        except ValueError:
-            args.append(p)
-    return tuple(args)
-
-
-@dataclass(frozen=True)
-class NodeSettings:
-    """Validated node configuration, built from a complete set of parameter values."""
-
-    params: RollParams
-    integrator: IntegratorConfig
-    conditioning: ConditioningConfig
-    #: Welch settings; fs_hz is imu_rate_hz, or a placeholder replaced by the estimated rate.
-    welch: WelchConfig
-    imu_rate_hz: float
-    psd_rate_hz: float
-    exposure_duration_s: float | None
-    max_lag_s: float
-    npts_frame_id: str
-    patient_frame_id: str
-    imu_qos: topics.QosSpec
-    output_qos: topics.QosSpec
-
-    @classmethod
-    def from_values(cls, values: Mapping[str, Any]) -> NodeSettings:
-        """Raises :class:`ParameterError` with the core validator's message."""
-        model = {k[len(ROS_PREFIX):]: v for k, v in values.items() if k.startswith(ROS_PREFIX)}
-        params = RollParams.from_mapping(model)
-        integrator = IntegratorConfig(dt_s=values["dt_s"], scheme=values["integrator_scheme"])
-        cond_names = [f.name for f in dataclasses.fields(ConditioningConfig)]
-        conditioning = ConditioningConfig(**{n: values[f"conditioning.{n}"] for n in cond_names})
-        # The pipeline has checks of its own across the three (a step its scheme cannot take).
-        Pipeline(params, integrator=integrator, conditioning=conditioning)
-        welch_kw: dict[str, Any] = {}
-        for f in dataclasses.fields(WelchConfig):
-            if f.init and f.name not in _WELCH_SKIP:
-                value = values[f"psd.{f.name}"]
-                welch_kw[f.name] = _window_spec(value) if f.name == "window" else value
-        imu_rate = float(values["imu_rate_hz"])
-        if not (math.isfinite(imu_rate) and imu_rate >= 0.0):
-            raise ParameterError(f"imu_rate_hz must be >= 0 (0: estimate from the stamps), got {imu_rate!r}")
-        welch = WelchConfig(fs_hz=imu_rate or _FS_PLACEHOLDER_HZ, **welch_kw)
-        psd_rate = float(values["psd_rate_hz"])
-        if not (math.isfinite(psd_rate) and 0.0 < psd_rate <= 50.0):
-            raise ParameterError(f"psd_rate_hz must be within (0, 50] Hz, got {psd_rate!r}")
-        exposure = float(values["iso.exposure_duration_s"])
-        if not (math.isfinite(exposure) and exposure >= 0.0):
-            raise ParameterError(f"iso.exposure_duration_s must be >= 0 s (0: measured), got {exposure!r}")
-        max_lag = float(values["max_lag_s"])
-        if not (math.isfinite(max_lag) and max_lag >= 0.0):
-            raise ParameterError(f"max_lag_s must be >= 0 s (0: never drop), got {max_lag!r}")
-        frames = {}
-        for key in ("npts_frame_id", "patient_frame_id"):
-            frame = str(values[key])
-            if not frame or frame != frame.strip():
-                raise ParameterError(f"{key} must be a non-empty frame id without surrounding blanks, got {frame!r}")
-            frames[key] = frame
-        imu_qos = topics.QosSpec(values["imu_qos_reliability"], values["imu_qos_depth"])
-        output_qos = topics.QosSpec(values["output_qos_reliability"], values["output_qos_depth"])
-        return cls(params, integrator, conditioning, welch, imu_rate, psd_rate, exposure or None, max_lag,
-                   frames["npts_frame_id"], frames["patient_frame_id"], imu_qos, output_qos)
-
-    def make_monitor(self) -> Monitor:
-        return Monitor(fs_hz=self.imu_rate_hz or None, welch=self.welch, exposure_duration_s=self.exposure_duration_s)
-
-    def make_pipeline(self) -> Pipeline:
-        return Pipeline(self.params, integrator=self.integrator, conditioning=self.conditioning)
-
-    def summary(self) -> dict[str, str]:
-        """One line per part, for the log and /diagnostics."""
-        w = self.welch
-        return {
-            "params.model": " ".join(f"{k}={v:g}" for k, v in self.params.to_dict().items()),
-            "params.integrator": f"{self.integrator.scheme} dt_s={self.integrator.dt_s:g}",
-            "params.conditioning": " ".join(f"{k}={v}" for k, v in dataclasses.asdict(self.conditioning).items()),
-            "params.psd": f"nperseg={w.nperseg} noverlap={w.noverlap} nfft={w.nfft} n_segments={w.n_segments} "
-            f"window={w.window} rate_hz={self.psd_rate_hz:g} imu_rate_hz={self.imu_rate_hz or 'estimate'}",
-            "params.qos": f"imu={self.imu_qos.reliability}/{self.imu_qos.depth} "
-            f"outputs={self.output_qos.reliability}/{self.output_qos.depth} max_lag_s={self.max_lag_s:g}",
-        }
+def descriptor(spec: ParamSpec) -> ParameterDescriptor:
+    """The rcl_interfaces descriptor of one parameter (description, ranges, read-only)."""
+    d = ParameterDescriptor(name=spec.name, description=spec.description, read_only=spec.read_only)
+    if spec.float_range is not None:
+        d.floating_point_range = [FloatingPointRange(from_value=spec.float_range[0], to_value=spec.float_range[1])]
+    if spec.int_range is not None:
+        d.integer_range = [IntegerRange(from_value=spec.int_range[0], to_value=spec.int_range[1], step=1)]
+    return d
 
 
 _REBUILD_PREFIXES = (ROS_PREFIX, "conditioning.")
@@ -502,9 +284,11 @@ class RollNode(Node):
         self._specs = {s.name: s for s in parameter_specs()}
         self._values: dict[str, Any] = {name: s.default for name, s in self._specs.items()}
         self._declaring = True
+        self._widen_overrides()
         # Registered before declaring, so initial values go through the same callback.
+        self.add_pre_set_parameters_callback(self._widen)
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.declare_parameters("", [(s.name, s.default, s.descriptor()) for s in self._specs.values()])
+        self.declare_parameters("", [(s.name, s.default, descriptor(s)) for s in self._specs.values()])
         self._declaring = False
         self.settings = NodeSettings.from_values(self._values)  # the cross-field checks of the initial set
         s = self.settings
@@ -642,6 +426,27 @@ class RollNode(Node):
         return matched
 
     # --- parameters ------------------------------------------------------------------------------
+
+    def _widen(self, params: list[Parameter]) -> list[Parameter]:
+        """An integer for a double parameter is taken as that double, as the params-file loader does.
+
+        rclpy's static typing would refuse ``model.K_n_per_m: 330000`` (an integer) outright;
+        :func:`npts_roll.settings.check_value` takes it, so the node does too.
+        """
+        out = []
+        for p in params:
+            spec = self._specs.get(p.name)
+            if spec is not None and spec.type_name == "double" and p.type_ == Parameter.Type.INTEGER:
+                p = Parameter(p.name, Parameter.Type.DOUBLE, float(p.value))
+            out.append(p)
+        return out
+
+    def _widen_overrides(self) -> None:
+        """:meth:`_widen` for the initial values (``--params-file``, ``-p``), which rclpy keeps in
+        ``_parameter_overrides``: declaration takes them without calling pre-set callbacks."""
+        overrides = getattr(self, "_parameter_overrides", None)
+        if isinstance(overrides, dict):
+            overrides.update({p.name: p for p in self._widen(list(overrides.values()))})
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         candidate = dict(self._values)
@@ -1022,8 +827,82 @@ def _time_msg(stamp_ns: int) -> TimeMsg:
 # --- executables ---------------------------------------------------------------------------------
 
 
+def _ros_sections(argv: Sequence[str]) -> Iterator[list[str]]:
+    """The argument lists of each ``--ros-args ... [--]`` section (rcl's command-line syntax)."""
+    section: list[str] | None = None
+    for arg in argv:
+        if arg == "--ros-args":
+            if section is not None:
+                yield section
+            section = []
+        elif section is not None and arg == "--":
+            yield section
+            section = None
+        elif section is not None:
+            section.append(arg)
+    if section is not None:
+        yield section
+
+
+def check_ros_args(argv: Sequence[str]) -> Settings:
+    """The settings the node will start on, from its ``--params-file`` and ``-p`` arguments.
+
+    Checked before rclpy sees them: rclpy itself ignores a key the node does not declare and
+    fails with a traceback on a file that is not YAML. Files and ``-p`` apply in order, later
+    ones winning, as rcl applies them. Raises :class:`ParameterError` naming the file (or
+    ``-p``), the key and the problem.
+    """
+    namespace, node_name = "/", topics.NODE_NAME
+    items: list[tuple[str, str]] = []
+    for section in _ros_sections(argv):
+        it = iter(section)
+        for arg in it:
+            if arg in ("-r", "--remap", "-p", "--param", "--params-file"):
+                value = next(it, "")
+                if arg == "--params-file":
+                    items.append(("file", value))
+                elif arg in ("-p", "--param"):
+                    items.append(("param", value))
+                else:
+                    rule = value.split(":", 1)[1] if value.startswith(f"{topics.NODE_NAME}:__") else value
+                    if rule.startswith("__ns:="):
+                        namespace = rule[len("__ns:="):]
+                    elif rule.startswith(("__node:=", "__name:=")):
+                        node_name = rule.split(":=", 1)[1]
+    values: dict[str, Any] = {}
+    sources: list[str] = []
+    for kind, text in items:
+        if kind == "file":
+            values.update(load_values(text, node_name=node_name, namespace=namespace))
+            sources.append(text)
+            continue
+        target, sep, raw = text.partition(":=")
+        if not sep:
+            raise ParameterError(f"-p {text}: expected name:=value")
+        if target.startswith(f"{node_name}:"):
+            target = target[len(node_name) + 1:]
+        elif ":" in target:  # addressed to another node
+            continue
+        values.update(check_values({target: parse_value(raw)}, source=f"-p {text}"))
+        sources.append("-p")
+    try:
+        return Settings.from_values(values)
+    except ParameterError as exc:
+        where = ", ".join(dict.fromkeys(sources)) or "defaults"
+        raise ParameterError(f"{where}: {exc}") from None
+
+
 def main(args: list[str] | None = None) -> int:
-    """``ros2 run npts_roll roll_node [--ros-args ...]``; 0 on a clean shutdown (SIGINT, SIGTERM)."""
+    """``ros2 run npts_roll roll_node [--ros-args ...]``; 0 on a clean shutdown (SIGINT, SIGTERM).
+
+    Invalid parameters (an unknown or misspelt key, a wrong type, a file that is not YAML) exit
+    2 with one line on stderr naming the file, the key and the problem, before rclpy starts.
+    """
+    try:
+        check_ros_args(sys.argv if args is None else args)
+    except ParameterError as exc:
+        print(f"{topics.NODE_NAME}: error: {exc}", file=sys.stderr)
+        return 2
     # The IMU thread and the executor's timers share the GIL; by default a thread waiting for it
     # waits up to 5 ms for the other to reach a switch point, longer than a 1 kHz sample interval.
     sys.setswitchinterval(_GIL_SWITCH_S)

@@ -34,6 +34,11 @@ ROS_PREFIX = "model."
 NODE_NAME = "roll_node"
 
 
+def _described(default: float, description: str) -> Any:
+    """A field whose description the node's parameter descriptors and docs/topics.md read."""
+    return dataclasses.field(default=default, metadata={"description": description})
+
+
 @dataclass(frozen=True)
 class RollParams:
     """Masses, geometry and suspension of the roll model (SI units, names carry them).
@@ -44,27 +49,27 @@ class RollParams:
     """
 
     #: Mass of NPTS and stretcher, M [kg] (Table 1).
-    M_kg: float = 227.50
+    M_kg: float = _described(227.50, "Mass of NPTS and stretcher, M [kg] (Table 1).")
     #: Mass of the patient, m [kg] (Table 1).
-    m_kg: float = 2.55
+    m_kg: float = _described(2.55, "Mass of the patient, m [kg] (Table 1).")
     #: Initial height of the NPTS centre of mass above the floor pivot, r [m] (Table 1).
-    r_m: float = 0.43
+    r_m: float = _described(0.43, "Initial height of the NPTS centre of mass above the floor pivot, r [m] (Table 1).")
     #: Initial height of the patient above the floor pivot, h [m] (Table 1).
-    h_m: float = 0.6
+    h_m: float = _described(0.6, "Initial height of the patient above the floor pivot, h [m] (Table 1).")
     #: Lateral distance from the centre of mass to each floor attachment, d [m] (Table 1).
-    d_m: float = 0.23
+    d_m: float = _described(0.23, "Lateral distance from the centre of mass to each floor attachment, d [m] (Table 1).")
     #: Roll moment of inertia about the NPTS centre of mass, I_x [kg m^2] (Table 1).
-    Ix_kg_m2: float = 9.40
+    Ix_kg_m2: float = _described(9.40, "Roll moment of inertia about the NPTS centre of mass, I_x [kg m^2] (Table 1).")
     #: Stiffness of each of the two floor attachments, K [N/m] (Sec. 5).
-    K_n_per_m: float = 330000.0
+    K_n_per_m: float = _described(330000.0, "Stiffness of each of the two floor attachments, K [N/m] (Sec. 5).")
     #: Stiffness of the mattress, k [N/m] (Sec. 5).
-    k_n_per_m: float = 8000.0
+    k_n_per_m: float = _described(8000.0, "Stiffness of the mattress, k [N/m] (Sec. 5).")
     #: Damping of each of the two floor attachments, C [N s/m] (Sec. 5).
-    C_ns_per_m: float = 1700.0
+    C_ns_per_m: float = _described(1700.0, "Damping of each of the two floor attachments, C [N s/m] (Sec. 5).")
     #: Damping of the mattress, c [N s/m] (Sec. 5).
-    c_ns_per_m: float = 60.0
+    c_ns_per_m: float = _described(60.0, "Damping of the mattress, c [N s/m] (Sec. 5).")
     #: Gravitational acceleration g [m/s^2].
-    g_m_s2: float = 9.81
+    g_m_s2: float = _described(9.81, "Gravitational acceleration g [m/s^2].")
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -129,30 +134,14 @@ class RollParams:
 
     @classmethod
     def load_yaml(cls, path: str | Path) -> RollParams:
-        """Read the model parameters from a node ``--params-file`` or a flat YAML mapping.
+        """The model parameters of a params file (the node's, or a flat mapping).
 
-        Keys of the node file that are not model parameters (``dt_s``, ``psd.*``, ...) are
-        ignored here; the node reads them itself.
+        The whole file is checked as the node checks it (:func:`npts_roll.settings.load_settings`):
+        an unknown key or a wrong type is refused, not ignored.
         """
-        path = Path(path)
-        try:
-            doc = yaml.safe_load(path.read_text())
-        except FileNotFoundError:
-            raise ParameterError(f"{path}: no such parameters file") from None
-        except (OSError, yaml.YAMLError) as exc:
-            raise ParameterError(f"{path}: cannot read parameters: {exc}") from None
-        if doc is None:
-            return cls()
-        if not isinstance(doc, dict):
-            raise ParameterError(f"{path}: expected a mapping at the top level")
-        flat = _ros_parameters(doc)
-        if flat is None:
-            flat = doc
-        model = {k: v for k, v in flat.items() if _is_model_key(k)}
-        try:
-            return cls.from_mapping(model)
-        except ParameterError as exc:
-            raise ParameterError(f"{path}: {exc}") from None
+        from .settings import load_settings  # settings builds on this module
+
+        return load_settings(path).params
 
     def save_yaml(self, path: str | Path, *, extra: Mapping[str, Any] | None = None) -> None:
         """Write a file the node accepts with ``--ros-args --params-file`` (and ``load_yaml``)."""
@@ -167,29 +156,3 @@ class RollParams:
 def names() -> tuple[str, ...]:
     """Field names of :class:`RollParams`, in kernel order."""
     return tuple(f.name for f in fields(RollParams))
-
-
-def _is_model_key(key: str) -> bool:
-    name = key[len(ROS_PREFIX):] if key.startswith(ROS_PREFIX) else key
-    return name in names()
-
-
-def _ros_parameters(doc: Mapping[str, Any]) -> dict[str, Any] | None:
-    """The ``ros__parameters`` of the first node in a ROS 2 params file, flattened with dots."""
-    for value in doc.values():
-        if isinstance(value, dict) and isinstance(value.get("ros__parameters"), dict):
-            return _flatten(value["ros__parameters"])
-    if isinstance(doc.get("ros__parameters"), dict):
-        return _flatten(doc["ros__parameters"])
-    return None
-
-
-def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, value in tree.items():
-        full = f"{prefix}{key}"
-        if isinstance(value, dict):
-            out.update(_flatten(value, full + "."))
-        else:
-            out[full] = value
-    return out

@@ -468,7 +468,7 @@ _Loader.add_implicit_resolver(
 def parse_value(text: str) -> Any:
     """A ``-p name:=value`` value as rcl reads it: a YAML scalar, else the text as a string."""
     try:
-        return yaml.load(text, Loader=_Loader) if text else ""  # noqa: S506 - a SafeLoader subclass
+        return yaml.load(text, Loader=_Loader) if text else ""  # a SafeLoader subclass: safe
     except yaml.YAMLError:
         return text
 
@@ -489,7 +489,7 @@ def _read_document(path: Path) -> Any:
     except UnicodeDecodeError as exc:
         raise ParameterError(f"{path}: not UTF-8 text (byte {exc.start}); a parameters file is YAML") from None
     try:
-        return yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader subclass
+        return yaml.load(text, Loader=_Loader)  # a SafeLoader subclass: safe
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""

@@ -116,7 +116,7 @@ def run_live(args: argparse.Namespace) -> int:
     for t in args.topics or []:
         if t not in bag_topics:
             raise BagError(f"topic {t} is not in {args.bag}; it has {', '.join(sorted(bag_topics))}")
-    rclpy.init()
+    rclpy.init(args=["npts-roll replay", "--ros-args", *args.ros_args] if getattr(args, "ros_args", None) else None)
     node = rclpy.create_node("npts_roll_player")
     reliability = ReliabilityPolicy.RELIABLE if args.qos_reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
     qos = QoSProfile(depth=1000, reliability=reliability)

@@ -30,15 +30,16 @@ from . import topics
 from .bags import BagSource, find_imu_topic, open_bag, read_imu, write_bag
 from .cdr import ImuBatch, encode_accel_stamped_batch, encode_joint_state_batch
 from .conditioning import ACCEPTED, ConditioningConfig
-from .errors import BagError
+from .errors import BagError, ParameterError
 from .identify import body_spectra
 from .integrate import IntegratorConfig
 from .iso2631 import ExposureMeter
 from .monitoring import EXPOSURES, prediction_spectra
 from .params import RollParams
-from .pipeline import Pipeline, Predictions
+from .pipeline import Predictions
 from .report import ReportWorker
-from .spectra import Spectrum, WelchConfig
+from .settings import Settings, add_settings_shortcuts, flat_values, settings_from, settings_overrides
+from .spectra import Spectrum
 
 NPTS_TOPIC = "/npts/imu"
 PATIENT_TOPIC = "/patient/imu"
@@ -68,10 +69,10 @@ def write_predictions(
     return 3 * n
 
 
-def _exposure(pred: Predictions, fs_hz: float) -> dict[str, dict[str, object]]:
+def _exposure(pred: Predictions, fs_hz: float, exposure_duration_s: float | None = None) -> dict[str, dict[str, object]]:
     out: dict[str, dict[str, object]] = {}
     for name, (attr, weighting) in EXPOSURES.items():
-        meter = ExposureMeter(fs_hz, weighting)
+        meter = ExposureMeter(fs_hz, weighting, exposure_duration_s=exposure_duration_s)
         meter.push(getattr(pred, attr))
         metrics = meter.metrics
         out[name] = asdict(metrics) if metrics is not None else {}
@@ -86,18 +87,26 @@ def offline(
     params: RollParams | None = None,
     integrator: IntegratorConfig | None = None,
     conditioning: ConditioningConfig | None = None,
+    settings: Settings | None = None,
     write_mcap: bool = True,
     plot: bool = True,
 ) -> dict[str, object]:
-    """Run a bag through the pipeline; write the outputs into ``out_dir``; return the summary."""
+    """Run a bag through the pipeline; write the outputs into ``out_dir``; return the summary.
+
+    ``settings`` are the node's (:func:`npts_roll.settings.load_settings` of its params file),
+    applied as the node applies them: model, integrator, conditioning, Welch (``psd.*`` at
+    ``imu_rate_hz`` or the estimated rate), ISO exposure duration and frame ids. ``params``,
+    ``integrator`` and ``conditioning``, when given, replace those parts of them.
+    """
     t0 = time.perf_counter()
+    settings = (settings or Settings.defaults()).with_parts(params=params, integrator=integrator,
+                                                           conditioning=conditioning)
     out = Path(out_dir)
     if out.exists() and any(out.iterdir()):
         raise BagError(f"output directory {out} is not empty; choose a new one or delete it")
     worker = ReportWorker().start() if plot else None
     try:
-        return _offline(bag, out, worker, t0, topic=topic, params=params, integrator=integrator,
-                        conditioning=conditioning, write_mcap=write_mcap)
+        return _offline(bag, out, worker, t0, topic=topic, settings=settings, write_mcap=write_mcap)
     finally:
         if worker is not None:
             worker.cancel()
@@ -110,9 +119,7 @@ def _offline(
     t0: float,
     *,
     topic: str | None,
-    params: RollParams | None,
-    integrator: IntegratorConfig | None,
-    conditioning: ConditioningConfig | None,
+    settings: Settings,
     write_mcap: bool,
 ) -> dict[str, object]:
     with open_bag(bag) as source:
@@ -122,25 +129,27 @@ def _offline(
     t_read = time.perf_counter()
     if floor.n_accepted == 0:
         raise BagError(f"{bag}: topic {name} has no decodable messages ({floor.n_rejected} rejected)")
-    pipe = Pipeline(params, integrator=integrator, conditioning=conditioning)
+    pipe = settings.make_pipeline()
     imu = floor.imu
     status, pred = pipe.push_batch(imu.stamp_ns, imu.linear_acceleration, imu.angular_velocity, imu.orientation)
     t_model = time.perf_counter()
     if len(pred) < 2:
         raise BagError(f"{bag}: only {len(pred)} usable samples on {name}; nothing to analyse")
     steps = np.diff(pred.stamp_ns)
-    fs_hz = 1e9 / float(np.median(steps[steps > 0]))
-    config = WelchConfig.matlab(fs_hz)
+    # The node's rule: imu_rate_hz when set, else the rate of the stamps.
+    fs_hz = settings.imu_rate_hz or 1e9 / float(np.median(steps[steps > 0]))
+    config = settings.welch_at(fs_hz)
     if len(pred) < config.nperseg:
         raise BagError(f"{bag}: {len(pred)} samples are fewer than one {config.nperseg}-point Welch segment")
     spectra = prediction_spectra(pred, config)
     measured = body_spectra(bodies.get(NPTS_TOPIC), bodies.get(PATIENT_TOPIC), config) if bodies else {}
-    exposure = _exposure(pred, fs_hz)
+    exposure = _exposure(pred, fs_hz, settings.exposure_duration_s)
     t_analysis = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     if worker is not None:  # drawn in parallel with the writing below
         worker.submit(out / "report.png", spectra, measured, title=f"{Path(bag).name}: {name}")
-    written = write_predictions(out / "predictions.mcap", pred) if write_mcap else 0
+    written = write_predictions(out / "predictions.mcap", pred, npts_frame=settings.npts_frame_id,
+                                patient_frame=settings.patient_frame_id) if write_mcap else 0
     t_write = time.perf_counter()
     _write_psd_csv(out / "psd.csv", spectra, measured)
     counters = pipe.counters.as_dict()
@@ -162,8 +171,12 @@ def _offline(
         "psd_peak_hz": {k: s.peak_hz() for k, s in spectra.items()},
         "measured_psd_peak_hz": {k: s.peak_hz() for k, s in measured.items()},
         "iso2631": exposure,
-        "welch": {"nperseg": config.nperseg, "noverlap": config.noverlap, "nfft": config.nfft, "window": "hamming (symmetric)"},
-        "model": params.to_dict() if params else RollParams().to_dict(),
+        "welch": {"nperseg": config.nperseg, "noverlap": config.noverlap, "nfft": config.nfft,
+                  "window": _ros_window(config.window) + (" (symmetric)" if config.symmetric_window else " (periodic)"),
+                  "detrend": config.detrend},
+        "model": settings.params.to_dict(),
+        # Every parameter of the run under the node's names: a params file as it stands.
+        "settings": flat_values(settings),
     }
     # Nothing is lost: every message read was answered, rejected by the pipeline, or not decodable.
     accounted = int(counters["answered"]) + sum(pipe.counters.rejected.values()) + floor.n_rejected  # type: ignore[call-overload]
@@ -179,6 +192,10 @@ def _offline(
     summary["real_time_factor"] = duration_s / wall if wall > 0 else None
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     return summary
+
+
+def _ros_window(window: object) -> str:
+    return ",".join(str(v) for v in window) if isinstance(window, tuple) else str(window)
 
 
 def _read_bodies(source: BagSource, *, exclude: str) -> dict[str, ImuBatch]:
@@ -209,23 +226,38 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--topic", help="floor IMU topic (default: the only Imu topic, or /floor/imu)")
     parser.add_argument("--offline", action="store_true", help="run in-process as fast as possible, no ROS")
     parser.add_argument("--out", metavar="DIR", help="offline: output directory (default out/<bag name>)")
-    parser.add_argument("--params", metavar="FILE", help="offline: model parameters YAML (default: the paper's)")
-    parser.add_argument("--dt", type=float, default=1e-3, metavar="S", help="offline: integrator step (default 0.001)")
+    parser.add_argument("--params", metavar="FILE",
+                        help="offline: the node's parameters file (roll_node: ros__parameters: ...) or a flat "
+                        "mapping of the same names, applied as the node applies it (default: its defaults)")
+    add_settings_shortcuts(parser, prefix="offline: ")
+    parser.add_argument("--dt", type=float, default=None, metavar="S",
+                        help="offline: largest integrator step, overrides dt_s of --params (default 0.001)")
     parser.add_argument("--no-predictions", action="store_true", help="offline: skip writing predictions.mcap")
     parser.add_argument("--no-plot", action="store_true", help="offline: skip report.png")
     from .player import add_live_arguments
 
     add_live_arguments(parser)
+    parser.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
+                        help="live: everything after it goes to rclpy (-r /imu:=/floor/imu remaps a topic)")
 
 
 def run_replay(args: argparse.Namespace) -> int:
+    overrides = settings_overrides(args)
     if not args.offline:
+        given = [opt for opt, value in (("--params", args.params), ("--dt", args.dt),
+                                        ("--sensor-frame", args.sensor_frame),
+                                        ("--mount-rpy-deg", args.mount_rpy_deg)) if value is not None]
+        if given:
+            raise ParameterError(f"{given[0]} applies with --offline; live, the running roll_node takes its "
+                                 "settings from its own --params-file")
         from .player import run_live
 
         return run_live(args)
+    if args.ros_args:
+        raise ParameterError("--ros-args applies to live playback; offline, use --params and the shortcuts")
     out = Path(args.out) if args.out else Path("out") / Path(args.bag).name
-    params = RollParams.load_yaml(args.params) if args.params else RollParams()
-    summary = offline(args.bag, out, topic=args.topic, params=params, integrator=IntegratorConfig(dt_s=args.dt),
+    settings = settings_from(args.params, overrides)
+    summary = offline(args.bag, out, topic=args.topic, settings=settings,
                       write_mcap=not args.no_predictions, plot=not args.no_plot)
     short = {k: summary[k] for k in ("topic", "messages_read", "answered", "rejected", "resets", "outputs_written",
                                      "psd_peak_hz", "real_time_factor")}

@@ -28,6 +28,7 @@ named (:mod:`difflib`), so a misspelling never silently leaves a default in effe
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import difflib
 import inspect
@@ -299,6 +300,23 @@ class Settings:
     def replace(self, values: Mapping[str, Any]) -> Settings:
         """A validated copy with some parameters changed (names and types checked)."""
         return Settings.from_values({**self.values, **check_values(values, source="settings")})
+
+    def with_parts(
+        self,
+        *,
+        params: RollParams | None = None,
+        integrator: IntegratorConfig | None = None,
+        conditioning: ConditioningConfig | None = None,
+    ) -> Settings:
+        """A copy with whole parts replaced (the core dataclasses, already validated)."""
+        values = dict(self.values)
+        if params is not None:
+            values.update({ROS_PREFIX + k: v for k, v in params.to_dict().items()})
+        if integrator is not None:
+            values.update({"dt_s": float(integrator.dt_s), "integrator_scheme": integrator.scheme})
+        if conditioning is not None:
+            values.update({f"conditioning.{k}": v for k, v in dataclasses.asdict(conditioning).items()})
+        return Settings.from_values(values)
 
     def welch_at(self, fs_hz: float) -> WelchConfig:
         """The Welch settings at the rate in use (``imu_rate_hz`` when set, else the estimated one)."""
@@ -574,3 +592,30 @@ def settings_from(path: str | Path | None, overrides: Mapping[str, Any] | None =
 def flat_values(settings: Settings) -> dict[str, Any]:
     """Every parameter and its value, JSON- and YAML-ready (the ``settings`` of summary.json)."""
     return {name: settings.values[name] for name in default_values()}
+
+
+# --- command-line shortcuts ----------------------------------------------------------------------
+
+
+def add_settings_shortcuts(parser: argparse.ArgumentParser, *, prefix: str = "") -> None:
+    """``--sensor-frame`` and ``--mount-rpy-deg``: the commonest settings, over a params file."""
+    parser.add_argument("--sensor-frame", choices=["flu", "frd"], default=None,
+                        help=f"{prefix}axes the IMU reports in, overrides conditioning.sensor_frame "
+                        "(flu: REP-103, z up; frd: z down)")
+    parser.add_argument("--mount-rpy-deg", nargs=3, type=float, default=None, metavar=("R", "P", "Y"),
+                        help=f"{prefix}IMU mounting in the vehicle in degrees, v = Rz(Y) Ry(P) Rx(R) v_imu; "
+                        "overrides conditioning.mount_{roll,pitch,yaw}_rad")
+
+
+def settings_overrides(args: argparse.Namespace) -> dict[str, object]:
+    """The parameter values the shortcuts set (radians in the settings, degrees on the command line)."""
+    out: dict[str, object] = {}
+    if getattr(args, "dt", None) is not None:
+        out["dt_s"] = args.dt
+    if getattr(args, "sensor_frame", None) is not None:
+        out["conditioning.sensor_frame"] = args.sensor_frame
+    if getattr(args, "mount_rpy_deg", None) is not None:
+        for axis, deg in zip(("roll", "pitch", "yaw"), args.mount_rpy_deg, strict=True):
+            out[f"conditioning.mount_{axis}_rad"] = math.radians(deg)
+    check_values(out, source="command line")
+    return out

@@ -946,6 +946,7 @@ def run_node(args: argparse.Namespace) -> int:
             raise ParameterError(f"{path}: no such parameters file")
         rcl_args += ["--params-file", str(path)]
     rcl_args += list(args.ros_args)
+    check_ros_args(rcl_args)  # a bad file is the CLI's one-line error, before rclpy starts
     return main(rcl_args)
 
 

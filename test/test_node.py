@@ -428,12 +428,18 @@ def test_invalid_parameters_are_refused_with_the_validators_reason(harness: Harn
         ([Parameter("psd.nperseg", value=64)], "read-only"),
         ([Parameter("imu_qos_reliability", value="reliable")], "read-only"),
         ([Parameter("dt_s", value=0.5)], ""),  # outside the descriptor's range
-        ([Parameter("model.K_n_per_m", value=330000)], "type"),  # an integer where a double is declared
+        ([Parameter("psd_rate_hz", value="fast")], "type"),  # a string where a double is declared
+        ([Parameter("psd_rate_hz", value=True)], "type"),
     ]
     for params, reason in cases:
         result = harness.call(pc.set_parameters(params)).results[0]
         assert not result.successful, params
         assert reason in result.reason, (params, result.reason)
+    # An integer for a double is that double, as in a params file (the value is the current one).
+    widened = harness.call(pc.set_parameters([Parameter("model.K_n_per_m", value=330000)])).results[0]
+    assert widened.successful, widened.reason
+    value = harness.call(pc.get_parameters(["model.K_n_per_m"])).values[0]
+    assert (value.type, value.double_value) == (3, 330000.0)  # rcl_interfaces PARAMETER_DOUBLE = 3
     # Coupled values are refused or accepted together.
     bad = harness.call(pc.set_parameters_atomically([Parameter("model.r_m", value=0.7),
                                                      Parameter("model.h_m", value=0.65)])).result
@@ -589,6 +595,97 @@ def test_invalid_params_file_stops_the_node_with_the_reason(tmp_path: Path) -> N
     assert code == 2, node.output
     assert "h_m (0.3 m) must be greater than r_m (0.43 m)" in node.output
     assert "Traceback" not in node.output
+
+
+BAD_FILES = {
+    "misspelt": ("/**/roll_node:\n  ros__parameters:\n    model.M_kgg: 3.0\n",
+                 "model.M_kgg is not a parameter of roll_node; did you mean model.M_kg?"),
+    "wrong type": ("roll_node:\n  ros__parameters:\n    conditioning:\n      mount_roll_rad: [1.5]\n",
+                   "conditioning.mount_roll_rad must be a double, got the list [1.5]"),
+    "broken yaml": ("roll_node:\n  ros__parameters:\n    dt_s: [0.001\n", "not valid YAML at line"),
+    "binary": (b"\x7fELF\x02\x01\x01\x00\x00", "not a text file (binary data)"),
+    "list": ("- roll_node\n- dt_s\n", "expected a mapping at the top level"),
+    "empty": ("", "the file is empty"),
+    "flat": ("dt_s: 0.001\n", "not a ROS 2 parameters file"),
+    "other node": ("monitor:\n  ros__parameters:\n    dt_s: 0.001\n", "no parameters for /roll_node"),
+}
+#: How the node is started: python -m, the console script ros2 run executes, and the CLI verb.
+ENTRY_POINTS = {
+    "module": lambda f: [sys.executable, "-m", "npts_roll.node", "--ros-args", "--params-file", str(f)],
+    "ros2 run": lambda f: [str(BIN / "roll_node"), "--ros-args", "--params-file", str(f)],
+    "npts-roll node": lambda f: [str(BIN / "npts-roll"), "node", "--params-file", str(f)],
+    "npts-roll node --ros-args": lambda f: [str(BIN / "npts-roll"), "node", "--ros-args", "--params-file", str(f)],
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_FILES))
+def test_a_bad_params_file_exits_2_with_one_line_naming_file_key_and_problem(tmp_path: Path, case: str) -> None:
+    text, fragment = BAD_FILES[case]
+    path = tmp_path / "params.yaml"
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    # Every entry point on the first cases, one each on the rest (each start imports rclpy).
+    entries = list(ENTRY_POINTS) if case in ("misspelt", "broken yaml") else [
+        list(ENTRY_POINTS)[list(BAD_FILES).index(case) % len(ENTRY_POINTS)]]
+    for entry in entries:
+        out = subprocess.run(ENTRY_POINTS[entry](path), capture_output=True, text=True, timeout=START_TIMEOUT_S,
+                             env=os.environ.copy(), cwd=REPO)
+        assert out.returncode == 2, (entry, out.stdout, out.stderr)
+        lines = out.stderr.splitlines()
+        assert len(lines) == 1, (entry, out.stderr)
+        assert str(path) in lines[0] and fragment in lines[0], (entry, lines[0])
+        assert lines[0].startswith("npts-roll node: error: " if entry.startswith("npts-roll") else "roll_node: error: ")
+        assert out.stdout == "", entry  # the node did not start
+
+
+def test_a_misspelt_dash_p_and_a_file_for_another_namespace_are_refused(tmp_path: Path) -> None:
+    path = tmp_path / "root.yaml"
+    path.write_text("roll_node:\n  ros__parameters:\n    dt_s: 0.0005\n")
+    cases = [
+        (node_command("/", "model.K_n_per_mm:=300000.0"),
+         "-p model.K_n_per_mm:=300000.0: model.K_n_per_mm is not a parameter of roll_node; did you mean model.K_n_per_m?"),
+        # roll_node: is the root namespace's node (rcl's rule), so the namespaced node would ignore it.
+        (node_command("/ambulance", params_files=[path]), f"{path}: no parameters for /ambulance/roll_node"),
+    ]
+    for cmd, fragment in cases:
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=START_TIMEOUT_S, env=os.environ.copy())
+        assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stderr
+        assert fragment in out.stderr
+
+
+def test_a_good_params_file_is_in_effect_with_integers_and_nested_keys(harness: Harness, tmp_path: Path) -> None:
+    path = tmp_path / "good.yaml"
+    path.write_text(
+        "/**/roll_node:\n  ros__parameters:\n"
+        "    model.K_n_per_m: 300000\n"  # an integer for a double
+        "    conditioning:\n      sensor_frame: frd\n      mount_roll_rad: 1.5707963267948966\n"
+        "    dt_s: 5e-4\n"  # a YAML 1.2 float, as rcl reads it
+        "    psd: {nperseg: 500, noverlap: 250}\n")
+    ns = "/t_settings"
+    node = NodeProcess(node_command(ns, params_files=[path]))
+    try:
+        node.wait_for("npts_roll roll_node ready")
+        pc = param_client(harness, f"{ns}/{topics.NODE_NAME}")
+        v = harness.call(pc.get_parameters(["model.K_n_per_m", "conditioning.sensor_frame",
+                                            "conditioning.mount_roll_rad", "dt_s", "psd.nperseg"])).values
+        assert (v[0].double_value, v[1].string_value, v[2].double_value, v[3].double_value, v[4].integer_value) == (
+            300000.0, "frd", 1.5707963267948966, 0.0005, 500)
+        # In effect, not only declared: the settings the node runs on, from its diagnostics.
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        name = topics.diagnostic_name(f"{ns.strip('/')}/{topics.NODE_NAME}")
+        seen: list[Any] = []
+        sub = harness.node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, lambda m: seen.extend(
+            st for st in m.status if st.name == name), 10)
+        harness.spin_until(lambda: bool(seen), 20.0, "diagnostics of the node")
+        harness.node.destroy_subscription(sub)
+        kv = {item.key: item.value for item in seen[-1].values}
+        assert "sensor_frame=frd" in kv["params.conditioning"] and "mount_roll_rad=1.5707963267948966" in kv[
+            "params.conditioning"]
+        assert "K_n_per_m=300000" in kv["params.model"] and kv["params.integrator"] == "rk4 dt_s=0.0005"
+        assert kv["params.psd"].startswith("nperseg=500 noverlap=250 ")
+    finally:
+        code = node.stop(signal.SIGINT)
+    assert code == 0, node.output
 
 
 def test_shipped_config_lists_every_parameter_with_its_default() -> None:

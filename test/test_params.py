@@ -63,6 +63,12 @@ def test_bad_yaml_files_give_clear_errors(tmp_path) -> None:
         RollParams.load_yaml(bad)
     unknown = tmp_path / "unknown.yaml"
     unknown.write_text("roll_node:\n  ros__parameters:\n    model.stiffness: 3\n")
-    assert RollParams.load_yaml(unknown) == RollParams()  # non-model keys belong to the node
+    # Refused, not ignored: the node would start on the default stiffness.
+    with pytest.raises(ParameterError, match=r"unknown.yaml: model.stiffness is not a parameter of roll_node"):
+        RollParams.load_yaml(unknown)
+    # Keys of the node that are not model parameters are known, and checked: taken here.
+    node_keys = tmp_path / "node.yaml"
+    node_keys.write_text("roll_node:\n  ros__parameters:\n    dt_s: 0.0005\n    model.K_n_per_m: 300000\n")
+    assert RollParams.load_yaml(node_keys) == RollParams(K_n_per_m=300000.0)
     with pytest.raises(ParameterError, match="unknown model parameter"):
         RollParams.from_mapping({"model.stiffness": 3})

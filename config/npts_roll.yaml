@@ -2,9 +2,14 @@
 #
 #   ros2 run npts_roll roll_node --ros-args --params-file config/npts_roll.yaml
 #   npts-roll node --params-file config/npts_roll.yaml
+#   npts-roll replay BAG --offline --params config/npts_roll.yaml   (the same file, in full)
+#   npts-roll fit BAG --params config/npts_roll.yaml
 #
-# Write floating-point values with a decimal point (330000.0, not 330000): ROS 2 parameters are
-# statically typed and an integer is refused where a double is declared.
+# Every key is checked before the node starts: a key it does not declare (a misspelling), a value
+# of the wrong type or a file that is not YAML stops it with one line naming the file and the key.
+# Keys may be dotted, as here, or nested (conditioning: then sensor_frame: frd). ROS 2 parameters
+# are statically typed: an integer is taken for a double (330000 for 330000.0), but a string, a
+# bool or a list is not a number, and a fraction is not an integer (psd.* counts samples).
 # (ro) marks read-only parameters: they size queues or buffers and are fixed at start-up.
 # Everything else can be changed at run time (ros2 param set, or any parameter client); a change
 # of model.*, conditioning.*, dt_s or integrator_scheme restarts the model from equilibrium at

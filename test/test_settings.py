@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -374,3 +375,12 @@ def test_live_replay_refuses_offline_only_settings(bags: dict[str, Path]) -> Non
     assert out.returncode == 2
     assert out.stderr.strip() == ("npts-roll replay: error: --sensor-frame applies with --offline; live, the "
                                   "running roll_node takes its settings from its own --params-file")
+
+
+def test_the_parameter_table_of_the_docs_names_every_parameter() -> None:
+    text = (REPO / "docs" / "topics.md").read_text()
+    section = text[text.index("## Parameters"):]
+    section = section[:section.index("\n## ", 1)]
+    rows = [line for line in section.splitlines() if line.startswith("| `")]
+    documented = {name for row in rows for name in re.findall(r"`([\w.]+)`", row.split("|")[1])}
+    assert documented == {s.name for s in parameter_specs()} | {"use_sim_time"}

@@ -8,6 +8,7 @@ import math
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -384,3 +385,49 @@ def test_the_parameter_table_of_the_docs_names_every_parameter() -> None:
     rows = [line for line in section.splitlines() if line.startswith("| `")]
     documented = {name for row in rows for name in re.findall(r"`([\w.]+)`", row.split("|")[1])}
     assert documented == {s.name for s in parameter_specs()} | {"use_sim_time"}
+
+
+def test_live_replay_honours_ros_args_remapping(tmp_path: Path, bags: dict[str, Path]) -> None:
+    """``replay BAG --ros-args -r FROM:=TO``: rcl's own remapping, no deprecated syntax."""
+    import os
+    import threading
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Imu
+
+    with open_bag(bags["upright"]) as src:
+        imu = read_imu(src, "/floor/imu").imu
+    short = imu.select(np.arange(len(imu)) < 200)
+    with write_bag(tmp_path / "short", storage="mcap") as sink:
+        sink.add_topic("/floor/imu", "sensor_msgs/msg/Imu")
+        sink.write_raw_batch("/floor/imu", short.stamp_ns, encode_imu_batch(short))
+    target = f"/remapped_{os.getpid()}/imu"
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("test_remap_listener", context=context)
+    got: dict[str, list[int]] = {"remapped": [], "original": []}
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    node.create_subscription(Imu, target, lambda m: got["remapped"].append(
+        m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec), qos)
+    node.create_subscription(Imu, "/floor/imu", lambda m: got["original"].append(0), qos)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    stop = threading.Event()
+    spinner = threading.Thread(target=lambda: [executor.spin_once(timeout_sec=0.05) for _ in iter(stop.is_set, True)])
+    spinner.start()
+    try:
+        out = cli("replay", str(tmp_path / "short"), "--no-progress", "--wait-subscribers", "20",
+                  "--ros-args", "-r", f"/floor/imu:={target}")
+        time.sleep(1.0)
+    finally:
+        stop.set()
+        spinner.join(timeout=10)
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    assert out.returncode == 0, out.stderr
+    assert got["original"] == []
+    # What arrived is the bag's messages, in order, on the remapped name.
+    n = len(got["remapped"])
+    assert n >= 100 and got["remapped"] == [int(s) for s in short.stamp_ns[:n]]

@@ -431,3 +431,37 @@ def test_live_replay_honours_ros_args_remapping(tmp_path: Path, bags: dict[str, 
     # What arrived is the bag's messages, in order, on the remapped name.
     n = len(got["remapped"])
     assert n >= 100 and got["remapped"] == [int(s) for s in short.stamp_ns[:n]]
+
+
+def test_fit_reads_the_floor_imu_with_the_files_mounting(tmp_path: Path) -> None:
+    from npts_roll.fit import fit_bag
+    from npts_roll.identify import FitConfig
+
+    truth = RollParams()
+    make_bag(tmp_path / "upright", BagSpec(duration_s=40.0, imu_rate_hz=500.0, seed=7), truth, command="test")
+    with open_bag(tmp_path / "upright") as src:
+        topics = src.topics()
+        floor = read_imu(src, "/floor/imu").imu
+        bodies = {t: read_imu(src, t).imu for t in ("/npts/imu", "/patient/imu")}
+    assert set(bodies) <= set(topics)
+    # The floor IMU on its side; the body IMUs as they were.
+    with write_bag(tmp_path / "side", storage="mcap") as sink:
+        sink.add_topic("/floor/imu", "sensor_msgs/msg/Imu")
+        sink.write_raw_batch("/floor/imu", floor.stamp_ns, encode_imu_batch(_rotate(floor, SIDE)))
+        for t, series in bodies.items():
+            sink.add_topic(t, "sensor_msgs/msg/Imu")
+            sink.write_raw_batch(t, series.stamp_ns, encode_imu_batch(series))
+    params = write(tmp_path / "p.yaml", "/**/roll_node:\n  ros__parameters:\n    conditioning.mount_roll_rad: "
+                   "1.5707963267948966\n    model.K_n_per_m: 400000\n")
+    out = cli("fit", str(tmp_path / "side"), "--params", str(params), "--json", "--out", str(tmp_path / "fitted.yaml"))
+    assert out.returncode == 0, out.stderr
+    doc = json.loads(out.stdout)
+    reference = fit_bag(tmp_path / "upright", floor_topic=None, npts_topic="/npts/imu", patient_topic="/patient/imu",
+                        initial=truth.replace(K_n_per_m=400000.0), config=FitConfig())
+    for short, name in (("K", "K_n_per_m"), ("C", "C_ns_per_m"), ("k", "k_n_per_m"), ("c", "c_ns_per_m")):
+        assert doc[short] == pytest.approx(getattr(reference.fitted, name), rel=1e-6), short
+    assert doc["settings"]["conditioning.mount_roll_rad"] == 1.5707963267948966
+    # The fitted file keeps the mounting, so it drives the node or a replay of the same IMU.
+    fitted = load_settings(tmp_path / "fitted.yaml")
+    assert fitted.conditioning.mount_roll_rad == 1.5707963267948966
+    assert fitted.params.K_n_per_m == pytest.approx(doc["K"])

@@ -163,14 +163,14 @@ def test_bad_files_are_refused_in_one_line_naming_the_file_and_key(tmp_path: Pat
 
 
 def test_missing_file_and_directory_are_named(tmp_path: Path) -> None:
-    with pytest.raises(ParameterError, match="missing.yaml: no such parameters file"):
+    with pytest.raises(ParameterError, match=re.escape("missing.yaml: no such parameters file")):
         load_settings(tmp_path / "missing.yaml")
     with pytest.raises(ParameterError, match="is a directory"):
         load_settings(tmp_path)
 
 
 def test_rollparams_load_yaml_is_the_same_strict_loader(tmp_path: Path) -> None:
-    with pytest.raises(ParameterError, match="did you mean model.K_n_per_m"):
+    with pytest.raises(ParameterError, match=re.escape("did you mean model.K_n_per_m")):
         RollParams.load_yaml(write(tmp_path / "p.yaml", NODE + "    model.K_n_per_mm: 3.0\n"))
 
 

@@ -30,6 +30,13 @@ message that is not a decodable Imu is counted as ``rejected.undecodable`` with 
 
 Parameters
 ----------
+Names, types, defaults and descriptions are those of :mod:`npts_roll.settings` (pure, shared with
+the offline replay and the fit). Before rclpy starts, :func:`check_ros_args` reads the
+``--params-file`` files and ``-p`` values with the same loader: an unknown or misspelt key, a
+wrong type or a file that is not YAML exits 2 with one line naming the file, the key and the
+problem (rclpy alone ignores undeclared keys and fails with a traceback on broken YAML). An
+integer given for a double is taken as that double, in a file, with ``-p`` and at run time.
+
 Every parameter is declared with a descriptor (units in the description; ranges where the core
 validator has a closed range; ``read_only`` for those that size queues or buffers). The
 parameter callback is registered before the parameters are declared, so initial values (from

@@ -1,14 +1,17 @@
 """``npts-roll replay BAG``: road tests through the model, live over topics or offline.
 
 Offline (``--offline --out DIR``) runs the same :class:`~npts_roll.pipeline.Pipeline` as the node,
-in-process, deterministically and as fast as the machine allows, and writes:
+in-process, deterministically and as fast as the machine allows, with the node's settings
+(``--params FILE``, the node's own parameters file, and the ``--sensor-frame`` and
+``--mount-rpy-deg`` shortcuts over it), and writes:
 
 * ``DIR/predictions.mcap``: the node's per-sample output topics (``/npts/accel``,
   ``/patient/accel``, ``/npts/state``), stamped with the input stamps;
 * ``DIR/psd.csv``: whole-record Welch PSDs (the paper's settings) of NPTS vertical, NPTS roll,
   patient vertical and floor vertical, plus the measured ones when the bag has body IMUs;
 * ``DIR/summary.json``: messages read, accepted, rejected by cause, outputs written, wall time
-  and real-time factor, PSD peak frequencies and ISO 2631-1 metrics;
+  and real-time factor, PSD peak frequencies and ISO 2631-1 metrics, and under ``settings``
+  every parameter of the run by the node's names (a params file: ``--params DIR/summary.json``);
 * ``DIR/report.png``: the PSDs like the paper's Fig. 5, measured spectra overlaid.
 
 Live (the default) publishes the bag's messages as ``ros2 bag play`` would: raw CDR, timed by the

@@ -661,7 +661,8 @@ def test_a_good_params_file_is_in_effect_with_integers_and_nested_keys(harness: 
         "    dt_s: 5e-4\n"  # a YAML 1.2 float, as rcl reads it
         "    psd: {nperseg: 500, noverlap: 250}\n")
     ns = "/t_settings"
-    node = NodeProcess(node_command(ns, params_files=[path]))
+    # The executable `ros2 run npts_roll roll_node` starts.
+    node = NodeProcess([str(BIN / "roll_node"), "--ros-args", "-r", f"__ns:={ns}", "--params-file", str(path)])
     try:
         node.wait_for("npts_roll roll_node ready")
         pc = param_client(harness, f"{ns}/{topics.NODE_NAME}")

@@ -268,7 +268,7 @@ def run_live(args: argparse.Namespace) -> int:
         source.close()
         raise
     checker = Checker(source)
-    rclpy.init()
+    rclpy.init(args=["npts-roll replay", "--ros-args", *args.ros_args] if getattr(args, "ros_args", None) else None)
     node = rclpy.create_node("npts_roll_player")
     reliability = ReliabilityPolicy.RELIABLE if args.qos_reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
     qos = QoSProfile(depth=1000, reliability=reliability)

@@ -240,3 +240,20 @@ def test_make_bag_from_csv_takes_the_unit_and_rate_options(tmp_path: Path) -> No
     assert_allclose(imu.linear_acceleration, [[0, 0, 9.80665], [0, 4.903325, 9.80665]], rtol=0, atol=1e-12)
     assert_allclose(imu.angular_velocity, [[math.pi / 2, 0, 0], [0, 0, -math.pi]], rtol=0, atol=1e-12)
     assert_array_equal(imu.angular_velocity_cov[:, 0], [0, 0])  # the gyro was measured
+
+
+def test_the_mounting_decides_which_vehicle_channels_a_csv_measured(tmp_path: Path) -> None:
+    """On its side (gravity on sensor +y), a CSV without az still measures heave, but not sway."""
+    n = 4000
+    t = np.arange(n) / FS_HZ
+    rng = np.random.default_rng(5)
+    rows = np.column_stack([t, 0.05 * rng.normal(size=n), 9.81 + np.sin(2 * np.pi * 8.0 * t),
+                            *(0.01 * rng.normal(size=(3, n)))])
+    path = _write(tmp_path / "side.csv", "t,ax,ay,gx,gy,gz", rows)
+    run = cli("replay", str(path), "--offline", "--no-plot", "--out", str(tmp_path / "out"), "--mount-rpy-deg", "90", "0", "0")
+    assert run.returncode == 0, run.stderr
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    channels = summary["measured_channels"]
+    assert (channels["heave"], channels["sway"], channels["roll"]) == (True, False, True)
+    assert channels["reasons"]["sway"].startswith("needs sensor accel_z")
+    assert summary["psd_peak_hz"]["npts_roll"] is None and abs(summary["psd_peak_hz"]["floor_vertical"] - 8.0) < 0.4

@@ -6,6 +6,14 @@ Options mirror ``ros2 bag play``: ``--rate``, ``--loop``, ``--start-offset``,
 ``--playback-duration``, ``--delay``, ``--topics``, ``--remap``, ``--clock`` and
 ``--start-paused`` (space toggles pause on a terminal). ``--record OUT`` records the node's output
 topics into a bag while playing, raw, with their receive times.
+
+Nothing is lost without a word (``docs/inputs.md``): a message a subscriber could not read (empty,
+truncated, not its type) is counted by topic and reason instead of being sent; before exiting,
+the player waits up to ``--ack-timeout`` for reliable subscribers to acknowledge everything
+(``Publisher.wait_for_all_acked``) and its last line says what was published, what was not and
+why, and on which topics delivery is unconfirmed. ``--topics /topic.field`` plays the
+``sensor_msgs/Imu`` nested in a vendor message as a plain Imu. The progress line counts only the
+topics played and moves four times a second whatever the message rate.
 """
 
 from __future__ import annotations

@@ -94,6 +94,7 @@ class RejectedMessage:
 class ImuRead:
     """An Imu topic read in full: accepted messages as arrays plus an account of the rest.
 
+    ``topic`` is the message path read (``/imu/data``, or ``/vendor/imu.imu`` for a nested Imu).
     ``n_read == len(imu) + len(rejected)`` always holds: every message read is accepted or
     counted. ``log_time_ns[i]`` is when the recorder received ``imu`` row i (the bag's log time);
     ``imu.stamp_ns`` is the sensor's header stamp.

@@ -49,9 +49,20 @@ table in ``docs/iso2631.md``. Its phase is the analog phase plus a constant time
 about one sample (residual 0.1 deg at 1 kHz, 11 deg at 80 Hz for 200 Hz): a pure time shift
 changes no r.m.s., VDV, MTVV or peak value.
 
-Below ``fs = 2 f2 = 200 Hz`` the 100 Hz band limit lies beyond Nyquist and 80 Hz (the top of
-the ISO 2631-1 health band) cannot be kept clear of aliasing, so :data:`MIN_FS_HZ` is 200 Hz
-and lower rates raise :class:`~npts_roll.errors.ParameterError`: resample first.
+Band-limited below 200 Hz
+-------------------------
+From ``fs = 2 f2 = 200 Hz`` up (:data:`FULL_BAND_FS_HZ`, with a relative tolerance of
+:data:`RATE_TOLERANCE` for rates estimated from stamps) the whole ISO 2631-1 health band
+0.5-80 Hz is weighted. Below it the weighting is evaluated up to a *band limit*
+:func:`band_limit_hz` ``= 0.4 fs`` (80 Hz at 200 Hz, so the two rules meet): the matched
+sections are fitted over ``[0, 0.45 fs]``, and the upward step, whose bilinear image is up to
+9 % off at 20 Hz, is magnitude-matched too; the digital ``|W|`` then stays within 2.7 % of the
+analog weighting over ``0.5 Hz .. band limit`` for every rate from :data:`MIN_FS_HZ` = 20 Hz
+to 200 Hz, the bound already accepted at 200 Hz (``docs/iso2631.md``). Above 0.4 fs a real IMU's own anti-alias filter is already
+rolling off, so what the sensor reports there is not the vibration either. The metrics carry
+the band limit (``ExposureMetrics.band_limit_hz``, ``full_band``): a metric over 0.5-20 Hz is
+not the standard's 0.5-80 Hz number, and callers say so once. Below 20 Hz (a band under 8 Hz)
+:class:`~npts_roll.errors.ParameterError` is raised.
 
 Exposure metrics (ISO 2631-1:1997 Clause 6 and Annex B)
 -------------------------------------------------------
@@ -77,8 +88,16 @@ from .spectra import as_finite_samples
 FloatArray = NDArray[np.float64]
 HealthZone = Literal["below", "caution", "above"]
 
-#: Lowest sampling rate the weighting filters accept [Hz]: twice the 100 Hz band limit f2.
-MIN_FS_HZ: Final[float] = 200.0
+#: Sampling rate from which the whole 0.5-80 Hz band is weighted [Hz]: twice the 100 Hz band limit f2.
+FULL_BAND_FS_HZ: Final[float] = 200.0
+#: Lowest sampling rate the weighting filters accept [Hz]; below FULL_BAND_FS_HZ the metrics are band-limited.
+MIN_FS_HZ: Final[float] = 20.0
+#: Relative tolerance on those two rates: a 200 Hz sensor whose stamps say 199.9998 Hz is a 200 Hz sensor.
+RATE_TOLERANCE: Final[float] = 1e-3
+#: Below FULL_BAND_FS_HZ the weighting is trusted up to this fraction of the sampling rate.
+BAND_LIMIT_FRACTION: Final[float] = 0.4
+#: The ISO 2631-1 health band [Hz] (Sec. 6.4 and Annex B).
+ISO_BAND_HZ: Final[tuple[float, float]] = (0.5, 80.0)
 #: ISO 2631-1 Sec. 6.2: the basic (r.m.s.) method is normally sufficient up to this crest factor.
 CREST_FACTOR_LIMIT: Final[float] = 9.0
 #: Annex B health guidance caution zone, Eq. (B.1) boundaries at 8 h [m/s^2] (Fig. B.1).
@@ -156,6 +175,17 @@ def weighting_params(name: str) -> WeightingParams:
         f"unknown frequency weighting {name!r}; choose one of {sorted(WEIGHTINGS)} "
         "(Wk vertical, Wd horizontal, Wj vertical under the head of a recumbent person)"
     )
+
+
+def is_full_band(fs_hz: float) -> bool:
+    """Whether weighting at ``fs_hz`` covers the whole 0.5-80 Hz band (within RATE_TOLERANCE)."""
+    return float(fs_hz) >= FULL_BAND_FS_HZ * (1.0 - RATE_TOLERANCE)
+
+
+def band_limit_hz(fs_hz: float) -> float:
+    """Top of the band the weighting at ``fs_hz`` covers [Hz]: 80 Hz from 200 Hz up, else 0.4 fs."""
+    fs = _check_fs(fs_hz)
+    return ISO_BAND_HZ[1] if is_full_band(fs) else BAND_LIMIT_FRACTION * fs
 
 
 # An analog section: (numerator, denominator) polynomial coefficients in s, highest power first.
@@ -282,7 +312,11 @@ def design_sos(name: str, fs_hz: float) -> FloatArray:
     ]
     if p.has_transition:
         rows.append(_matched_biquad(_transition(two_pi * p.f3_hz, two_pi * p.f4_hz, p.q4), fs, f_fit_hz))
-    if p.has_step:
+    if p.has_step and not is_full_band(fs):
+        # Below 200 Hz the step's corners (2.4-5.3 Hz) are no longer far below Nyquist and its
+        # bilinear image is bent (9 % off at 20 Hz); the matched design keeps it within 0.3 %.
+        rows.append(_matched_biquad(_step(two_pi * p.f5_hz, p.q5, two_pi * p.f6_hz, p.q6), fs, f_fit_hz))
+    elif p.has_step:
         # One warping factor for both corners, taken at their geometric mean, keeps the step's
         # DC gain (f5/f6)^2 exact; warping each corner separately would shift it slightly.
         fc_hz = math.sqrt(p.f5_hz * p.f6_hz)
@@ -297,11 +331,11 @@ def _check_fs(fs_hz: float) -> float:
     if isinstance(fs_hz, bool) or not isinstance(fs_hz, (int, float, np.number)):
         raise ParameterError(f"fs_hz must be a number, got {fs_hz!r}")
     fs = float(fs_hz)
-    if not math.isfinite(fs) or fs < MIN_FS_HZ:
+    if not math.isfinite(fs) or fs < MIN_FS_HZ * (1.0 - RATE_TOLERANCE):
         raise ParameterError(
-            f"fs_hz={fs_hz!r} is below the {MIN_FS_HZ:g} Hz minimum for ISO 2631-1 weighting: the "
-            "100 Hz band limit must lie below Nyquist for 0.5-80 Hz to be weighted correctly; "
-            "resample the data to at least 200 Hz"
+            f"fs_hz={fs_hz!r} is below the {MIN_FS_HZ:g} Hz minimum for ISO 2631-1 weighting: the usable "
+            f"band would end below {BAND_LIMIT_FRACTION * MIN_FS_HZ:g} Hz, under the 4-9 Hz body modes; "
+            f"record at {MIN_FS_HZ:g} Hz or more ({FULL_BAND_FS_HZ:g} Hz for the whole 0.5-80 Hz band)"
         )
     return fs
 
@@ -333,6 +367,11 @@ class WeightingFilter:
     @property
     def params(self) -> WeightingParams:
         return self._params
+
+    @property
+    def band_limit_hz(self) -> float:
+        """Top of the band this filter weights correctly [Hz] (:func:`band_limit_hz`)."""
+        return band_limit_hz(self._fs_hz)
 
     @property
     def sos(self) -> FloatArray:
@@ -416,6 +455,11 @@ class ExposureMetrics:
     basic_method_valid: bool
     health_method: Literal["rms", "vdv"]
     health_zone: HealthZone
+    #: The metrics cover ``0.5 Hz .. band_limit_hz`` (weighted: :func:`band_limit_hz`; unweighted:
+    #: Nyquist) [Hz].
+    band_limit_hz: float
+    #: Whether that is the whole ISO 2631-1 band 0.5-80 Hz (always False unweighted below 160 Hz).
+    full_band: bool
 
 
 class ExposureMeter:
@@ -424,7 +468,8 @@ class ExposureMeter:
     Parameters
     ----------
     fs_hz:
-        Sampling rate [Hz]; with a weighting at least :data:`MIN_FS_HZ`.
+        Sampling rate [Hz]; with a weighting at least :data:`MIN_FS_HZ`, and below
+        :data:`FULL_BAND_FS_HZ` the metrics are band-limited (``band_limit_hz``).
     weighting:
         ``"Wk"``, ``"Wd"``, ``"Wj"``, or ``None`` / ``"none"`` for an input that is already
         weighted (or a deliberately unweighted evaluation).
@@ -498,6 +543,16 @@ class ExposureMeter:
     @property
     def fs_hz(self) -> float:
         return self._fs_hz
+
+    @property
+    def band_limit_hz(self) -> float:
+        """Top of the band the metrics cover [Hz]: the weighting's band limit, or Nyquist unweighted."""
+        return 0.5 * self._fs_hz if self._filter is None else self._filter.band_limit_hz
+
+    @property
+    def full_band(self) -> bool:
+        """Whether the metrics cover the whole 0.5-80 Hz ISO 2631-1 band."""
+        return self.band_limit_hz >= ISO_BAND_HZ[1]
 
     @property
     def weighting(self) -> str:
@@ -603,4 +658,6 @@ class ExposureMeter:
             basic_method_valid=basic_ok,
             health_method="rms" if basic_ok else "vdv",
             health_zone=zone_rms if basic_ok else zone_vdv,
+            band_limit_hz=self.band_limit_hz,
+            full_band=self.full_band,
         )

@@ -3,7 +3,12 @@
 One :class:`Monitor` serves the node (published from a timer) and the offline replay (read once
 at the end), so both report the same numbers. Spectra use the paper's Welch settings by default
 (``WelchConfig.matlab``: 1000-point symmetric Hamming segments, 50 % overlap, nfft 1024), over a
-sliding window of ``n_segments`` segments. Exposure follows ISO 2631-1: patient vertical with
+sliding window of ``n_segments`` segments, shortened by the same rule as offline
+(:func:`~npts_roll.spectra.adapt_welch`) for a record of :data:`LIVE_RECORD_S` seconds: at 30 Hz
+a 1000-point segment would take 33 s to fill; 256 points give a first spectrum after 8.5 s.
+The rate, when not given, is estimated from the first :data:`RATE_ESTIMATE_SAMPLES` stamps by
+:func:`~npts_roll.rate.estimate_rate_hz`; the exposure meters' band limit
+(:attr:`Monitor.band_limit_hz`) says how much of 0.5-80 Hz the metrics cover. Exposure follows ISO 2631-1: patient vertical with
 Wk, patient lateral with Wd, k = 1 for both (``docs/iso2631.md``: indicators for a recumbent
 neonate, not a verdict).
 
@@ -24,7 +29,8 @@ from .conditioning import ACCEPTED
 from .errors import ParameterError
 from .iso2631 import ExposureMeter, ExposureMetrics
 from .pipeline import Predictions
-from .spectra import RollingWelch, Spectrum, WelchConfig, welch
+from .rate import RateEstimate, estimate_rate_hz
+from .spectra import RollingWelch, Spectrum, WelchChoice, WelchConfig, adapt_welch, welch
 
 #: Spectrum name -> (Predictions attribute, units).
 SPECTRA: dict[str, tuple[str, str]] = {
@@ -52,6 +58,9 @@ EXPOSURES: dict[str, tuple[str, str]] = {
 }
 #: Samples used to estimate the rate when none is given.
 RATE_ESTIMATE_SAMPLES = 64
+#: The record the live Welch settings are chosen for [s]: a minute, so that the rolling spectra
+#: settle within about a minute at any rate from 20 Hz up (docs/iso2631.md, "Spectra").
+LIVE_RECORD_S = 60.0
 
 
 class Monitor:
@@ -72,6 +81,8 @@ class Monitor:
         self._exposure_duration_s = exposure_duration_s
         self._pending: list[Predictions] = []
         self._fs_hz: float | None = None
+        self._rate: RateEstimate | None = None
+        self._choice: WelchChoice | None = None
         self._rolling: dict[str, RollingWelch] = {}
         self._meters: dict[str, ExposureMeter] = {}
         if fs_hz is not None:
@@ -86,11 +97,29 @@ class Monitor:
     def welch(self) -> WelchConfig | None:
         return next(iter(self._rolling.values())).config if self._rolling else None
 
+    @property
+    def welch_choice(self) -> WelchChoice | None:
+        """The Welch settings in use and why they were chosen (None while estimating the rate)."""
+        return self._choice
+
+    @property
+    def rate(self) -> RateEstimate | None:
+        """The rate estimate, when the rate was estimated from the stamps."""
+        return self._rate
+
+    @property
+    def band_limit_hz(self) -> float | None:
+        """Top of the band the weighted exposure covers [Hz] (80 from 200 Hz up); None before the rate."""
+        meters = [m for name, m in self._meters.items() if EXPOSURES[name][1] != "none"]
+        return min(m.band_limit_hz for m in meters) if meters else None
+
     def _configure(self, fs_hz: float) -> None:
         if self._welch_template is not None:
-            config = dataclasses.replace(self._welch_template, fs_hz=fs_hz)
+            template = dataclasses.replace(self._welch_template, fs_hz=fs_hz)
         else:
-            config = WelchConfig.matlab(fs_hz, n_segments=self._n_segments)
+            template = WelchConfig.matlab(fs_hz, n_segments=self._n_segments)
+        self._choice = adapt_welch(template, round(LIVE_RECORD_S * fs_hz))
+        config = self._choice.config
         self._fs_hz = fs_hz
         self._rolling = {name: RollingWelch(config, units=units, label=name) for name, (_, units) in SPECTRA.items()}
         self._meters = {
@@ -113,9 +142,8 @@ class Monitor:
             stamps = np.concatenate([p.stamp_ns for p in self._pending])
             if stamps.size < RATE_ESTIMATE_SAMPLES:
                 return
-            steps = np.diff(stamps)
-            steps = steps[steps > 0]
-            self._configure(1e9 / float(np.median(steps)))
+            self._rate = estimate_rate_hz(stamps)
+            self._configure(self._rate.rate_hz)
             pending, self._pending = self._pending, []
             for p in pending:
                 self._feed(p)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -30,19 +31,23 @@ from . import topics
 from .bags import BagSource, find_imu_topic, open_bag, read_imu, write_bag
 from .cdr import ImuBatch, encode_accel_stamped_batch, encode_joint_state_batch
 from .conditioning import ACCEPTED, ConditioningConfig
-from .errors import BagError
+from .errors import BagError, ParameterError
 from .identify import body_spectra
 from .integrate import IntegratorConfig
-from .iso2631 import ExposureMeter
+from .iso2631 import FULL_BAND_FS_HZ, ISO_BAND_HZ, MIN_FS_HZ, ExposureMeter, band_limit_hz
 from .monitoring import EXPOSURES, prediction_spectra
 from .params import RollParams
 from .pipeline import Pipeline, Predictions
+from .rate import estimate_rate_hz
 from .report import ReportWorker
-from .spectra import Spectrum, WelchConfig
+from .resample import ResampleInfo, resample_imu
+from .spectra import Spectrum, WelchConfig, adapt_welch
 
 NPTS_TOPIC = "/npts/imu"
 PATIENT_TOPIC = "/patient/imu"
 #: The node's per-sample outputs, as absolute names in predictions.mcap.
+#: A run that is not on a terminal prints progress only after this long, and then at most this often [s].
+PROGRESS_QUIET_S = 10.0
 OUTPUT_TOPICS = {f"/{name}": topics.TYPES[name] for name in (topics.NPTS_ACCEL, topics.PATIENT_ACCEL, topics.NPTS_STATE)}
 
 
@@ -68,16 +73,6 @@ def write_predictions(
     return 3 * n
 
 
-def _exposure(pred: Predictions, fs_hz: float) -> dict[str, dict[str, object]]:
-    out: dict[str, dict[str, object]] = {}
-    for name, (attr, weighting) in EXPOSURES.items():
-        meter = ExposureMeter(fs_hz, weighting)
-        meter.push(getattr(pred, attr))
-        metrics = meter.metrics
-        out[name] = asdict(metrics) if metrics is not None else {}
-    return out
-
-
 def offline(
     bag: str | Path,
     out_dir: str | Path,
@@ -88,8 +83,15 @@ def offline(
     conditioning: ConditioningConfig | None = None,
     write_mcap: bool = True,
     plot: bool = True,
+    resample_hz: float | None = None,
+    progress: bool = True,
 ) -> dict[str, object]:
-    """Run a bag through the pipeline; write the outputs into ``out_dir``; return the summary."""
+    """Run a bag through the pipeline; write the outputs into ``out_dir``; return the summary.
+
+    ``resample_hz`` puts the floor IMU on a uniform grid at that rate first
+    (:func:`~npts_roll.resample.resample_imu`); ``progress`` allows stage lines on stderr
+    (on a terminal, or after :data:`PROGRESS_QUIET_S`).
+    """
     t0 = time.perf_counter()
     out = Path(out_dir)
     if out.exists() and any(out.iterdir()):
@@ -97,7 +99,8 @@ def offline(
     worker = ReportWorker().start() if plot else None
     try:
         return _offline(bag, out, worker, t0, topic=topic, params=params, integrator=integrator,
-                        conditioning=conditioning, write_mcap=write_mcap)
+                        conditioning=conditioning, write_mcap=write_mcap, resample_hz=resample_hz,
+                        progress=_Progress(t0, enabled=progress))
     finally:
         if worker is not None:
             worker.cancel()
@@ -114,7 +117,10 @@ def _offline(
     integrator: IntegratorConfig | None,
     conditioning: ConditioningConfig | None,
     write_mcap: bool,
+    resample_hz: float | None = None,
+    progress: _Progress | None = None,
 ) -> dict[str, object]:
+    progress = progress or _Progress(t0, enabled=False)
     with open_bag(bag) as source:
         name = find_imu_topic(source, topic)
         floor = read_imu(source, name)
@@ -124,22 +130,51 @@ def _offline(
         raise BagError(f"{bag}: topic {name} has no decodable messages ({floor.n_rejected} rejected)")
     pipe = Pipeline(params, integrator=integrator, conditioning=conditioning)
     imu = floor.imu
+    resample_info: ResampleInfo | None = None
+    if resample_hz is not None:
+        imu, resample_info = resample_imu(imu, resample_hz)
+        # Measured body spectra are taken at the floor's rate, so the bodies go on the same grid.
+        bodies = {t: resample_imu(b, resample_hz)[0] for t, b in bodies.items()}
+    progress.stage(f"read {floor.n_read} messages; running the model on {len(imu)} samples")
     status, pred = pipe.push_batch(imu.stamp_ns, imu.linear_acceleration, imu.angular_velocity, imu.orientation)
     t_model = time.perf_counter()
     if len(pred) < 2:
         raise BagError(f"{bag}: only {len(pred)} usable samples on {name}; nothing to analyse")
-    steps = np.diff(pred.stamp_ns)
-    fs_hz = 1e9 / float(np.median(steps[steps > 0]))
-    config = WelchConfig.matlab(fs_hz)
-    if len(pred) < config.nperseg:
-        raise BagError(f"{bag}: {len(pred)} samples are fewer than one {config.nperseg}-point Welch segment")
+    progress.stage(f"analysing {len(pred)} predictions")
+    warnings: list[str] = []
+    rate = estimate_rate_hz(pred.stamp_ns)
+    fs_hz = rate.rate_hz
+    try:
+        choice = adapt_welch(WelchConfig.matlab(fs_hz), len(pred))
+    except ParameterError as exc:
+        raise BagError(f"{bag}: {exc}") from exc
+    config = choice.config
     spectra = prediction_spectra(pred, config)
     measured = body_spectra(bodies.get(NPTS_TOPIC), bodies.get(PATIENT_TOPIC), config) if bodies else {}
-    exposure = _exposure(pred, fs_hz)
+    # Resampling up adds no bandwidth: the band the sensor measured is what the metrics cover.
+    sensor_fs_hz = resample_info.input_rate_hz if resample_info is not None else fs_hz
+    exposure, band_limit = _exposure(pred, fs_hz, sensor_fs_hz)
+    if band_limit is None:
+        warnings.append(f"no ISO 2631-1 metrics: the record is at {fs_hz:.4g} Hz, below the {MIN_FS_HZ:g} Hz minimum")
+    elif band_limit < ISO_BAND_HZ[1]:
+        warnings.append(
+            f"ISO 2631-1 metrics cover {ISO_BAND_HZ[0]:g}-{band_limit:.3g} Hz only, not {ISO_BAND_HZ[0]:g}-"
+            f"{ISO_BAND_HZ[1]:g} Hz: the IMU records at {sensor_fs_hz:.4g} Hz (the whole band needs "
+            f"{FULL_BAND_FS_HZ:g} Hz); compare them only with metrics over the same band"
+        )
+    for text in warnings:
+        print(f"npts-roll replay: warning: {text}", file=sys.stderr, flush=True)
     t_analysis = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
+    files = ["psd.csv", "summary.json"]
     if worker is not None:  # drawn in parallel with the writing below
-        worker.submit(out / "report.png", spectra, measured, title=f"{Path(bag).name}: {name}")
+        progress.stage("drawing report.png")
+        worker.submit(out / "report.png", spectra, measured, title=f"{Path(bag).name}: {name}",
+                      metrics=exposure, band_limit_hz=band_limit)
+        files.append("report.png")
+    if write_mcap:
+        progress.stage(f"writing predictions.mcap ({3 * len(pred)} messages)")
+        files.append("predictions.mcap")
     written = write_predictions(out / "predictions.mcap", pred) if write_mcap else 0
     t_write = time.perf_counter()
     _write_psd_csv(out / "psd.csv", spectra, measured)
@@ -158,16 +193,29 @@ def _offline(
         "resets": counters["resets"],
         "outputs_written": written,
         "fs_hz": fs_hz,
+        "rate": rate.as_dict(),
+        "resample": resample_info.as_dict() if resample_info is not None else None,
         "record_duration_s": duration_s,
         "psd_peak_hz": {k: s.peak_hz() for k, s in spectra.items()},
         "measured_psd_peak_hz": {k: s.peak_hz() for k, s in measured.items()},
+        "psd_max_frequency_hz": float(next(iter(spectra.values())).freq_hz[-1]),
         "iso2631": exposure,
-        "welch": {"nperseg": config.nperseg, "noverlap": config.noverlap, "nfft": config.nfft, "window": "hamming (symmetric)"},
+        "band_limit_hz": band_limit,
+        "iso_band_hz": [ISO_BAND_HZ[0], band_limit] if band_limit is not None else None,
+        # Mean removed: gravity, mounting offsets and a mean patient load are not vibration.
+        "floor_vertical_rms_m_s2": float(np.std(pred.floor_vertical_m_s2)),
+        "patient_vertical_rms_m_s2": float(np.std(pred.patient_vertical_m_s2)),
+        "patient_lateral_rms_m_s2": float(np.std(pred.patient_lateral_m_s2)),
+        "welch": choice.as_dict(),
+        "warnings": warnings,
+        "files": files,
         "model": params.to_dict() if params else RollParams().to_dict(),
     }
-    # Nothing is lost: every message read was answered, rejected by the pipeline, or not decodable.
-    accounted = int(counters["answered"]) + sum(pipe.counters.rejected.values()) + floor.n_rejected  # type: ignore[call-overload]
-    summary["unaccounted"] = floor.n_read - accounted
+    # Nothing is lost: every message read was decoded or counted as not decodable, and every sample
+    # handed to the pipeline (the decoded ones, or the resampled grid) was answered or rejected.
+    pipeline_in = resample_info.samples_out if resample_info is not None else floor.n_accepted
+    accounted = int(counters["answered"]) + sum(pipe.counters.rejected.values())  # type: ignore[call-overload]
+    summary["unaccounted"] = (floor.n_read - floor.n_accepted - floor.n_rejected) + (pipeline_in - accounted)
     if summary["unaccounted"] != 0:
         raise RuntimeError(f"{summary['unaccounted']} messages of {bag} are unaccounted for: this is a bug")
     if worker is not None:
@@ -178,7 +226,59 @@ def _offline(
                          "write_predictions": t_write - t_analysis, "report": t_end - t_write}
     summary["real_time_factor"] = duration_s / wall if wall > 0 else None
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    progress.done()
     return summary
+
+
+def _exposure(
+    pred: Predictions, fs_hz: float, sensor_fs_hz: float
+) -> tuple[dict[str, dict[str, object] | None], float | None]:
+    """ISO 2631-1 metrics per axis and the band they cover (None, None below MIN_FS_HZ)."""
+    out: dict[str, dict[str, object] | None] = {}
+    try:
+        band_hz = min(band_limit_hz(fs_hz), band_limit_hz(sensor_fs_hz))
+    except ParameterError:
+        return dict.fromkeys(EXPOSURES), None
+    for name, (attr, weighting) in EXPOSURES.items():
+        meter = ExposureMeter(fs_hz, weighting)
+        meter.push(getattr(pred, attr))
+        metrics = meter.metrics
+        if metrics is None:
+            out[name] = None
+            continue
+        row = asdict(metrics)
+        row["band_limit_hz"] = band_hz
+        row["full_band"] = band_hz >= ISO_BAND_HZ[1]
+        out[name] = row
+    return out, band_hz
+
+
+class _Progress:
+    """Stage lines on stderr: as they come on a terminal, else only once a run has gone on for a while.
+
+    A test or a pipe gets nothing for a run shorter than :data:`PROGRESS_QUIET_S`, and then at most
+    one line per :data:`PROGRESS_QUIET_S`; a terminal gets every stage.
+    """
+
+    def __init__(self, t0: float, *, enabled: bool = True) -> None:
+        self._t0 = t0
+        self._tty = enabled and sys.stderr.isatty()
+        self._enabled = enabled
+        self._last = t0
+        self._shown = False
+
+    def stage(self, text: str) -> None:
+        if not self._enabled:
+            return
+        now = time.perf_counter()
+        if self._tty or (now - self._t0 >= PROGRESS_QUIET_S and now - self._last >= PROGRESS_QUIET_S):
+            print(f"npts-roll replay: [{now - self._t0:6.1f} s] {text}", file=sys.stderr, flush=True)
+            self._last = now
+            self._shown = True
+
+    def done(self) -> None:
+        if self._shown:
+            print(f"npts-roll replay: [{time.perf_counter() - self._t0:6.1f} s] done", file=sys.stderr, flush=True)
 
 
 def _read_bodies(source: BagSource, *, exclude: str) -> dict[str, ImuBatch]:
@@ -213,6 +313,9 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dt", type=float, default=1e-3, metavar="S", help="offline: integrator step (default 0.001)")
     parser.add_argument("--no-predictions", action="store_true", help="offline: skip writing predictions.mcap")
     parser.add_argument("--no-plot", action="store_true", help="offline: skip report.png")
+    parser.add_argument("--resample", type=float, metavar="HZ",
+                        help="offline: resample the floor IMU onto a uniform HZ grid first (scipy resample_poly; "
+                        "gaps stay gaps)")
     from .player import add_live_arguments
 
     add_live_arguments(parser)
@@ -226,12 +329,15 @@ def run_replay(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("out") / Path(args.bag).name
     params = RollParams.load_yaml(args.params) if args.params else RollParams()
     summary = offline(args.bag, out, topic=args.topic, params=params, integrator=IntegratorConfig(dt_s=args.dt),
-                      write_mcap=not args.no_predictions, plot=not args.no_plot)
+                      write_mcap=not args.no_predictions, plot=not args.no_plot, resample_hz=args.resample)
     short = {k: summary[k] for k in ("topic", "messages_read", "answered", "rejected", "resets", "outputs_written",
                                      "psd_peak_hz", "real_time_factor")}
-    vert = summary["iso2631"]["patient_vertical"]  # type: ignore[index]
+    vert = summary["iso2631"]["patient_vertical"] or {}  # type: ignore[index]
     short["patient_vertical_a_w_rms_m_s2"] = vert.get("a_w_rms_m_s2")
     short["patient_vertical_vdv_m_s175"] = vert.get("vdv_m_s175")
+    short["band_limit_hz"] = summary["band_limit_hz"]
     print(json.dumps(short, indent=2, default=float))
-    print(f"report: {out / 'report.png'}  summary: {out / 'summary.json'}  predictions: {out / 'predictions.mcap'}")
+    labels = {"report.png": "report", "summary.json": "summary", "predictions.mcap": "predictions", "psd.csv": "psd"}
+    written = [f for f in ("report.png", "summary.json", "psd.csv", "predictions.mcap") if f in summary["files"]]  # type: ignore[operator]
+    print("  ".join(f"{labels[f]}: {out / f}" for f in written))
     return 0

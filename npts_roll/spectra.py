@@ -20,6 +20,7 @@ MathWorks, ``pwelch`` documentation: default window is a symmetric Hamming windo
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -380,6 +381,111 @@ def welch(
         total += kernel(segments[start : start + _BATCH_BLOCK_SEGMENTS]).sum(axis=0)
     n = int(segments.shape[0])
     return Spectrum(config.freq_hz(), total / n, units, n, config.fs_hz, label)
+
+
+#: The adaptive segment rule (:func:`adapt_welch`, ``docs/iso2631.md`` "Spectra of short or slow
+#: records"): a record must give at least this many averaged segments ...
+MIN_AVERAGED_SEGMENTS = 8
+#: ... at a frequency resolution ``fs / nperseg`` no coarser than this [Hz] ...
+MAX_RESOLUTION_HZ = 1.0
+#: ... and no segment is ever shorter than this [samples].
+MIN_NPERSEG = 16
+
+
+def segments_in(n_samples: int, config: WelchConfig) -> int:
+    """Segments :func:`welch` averages over a record of ``n_samples`` (0 if it is shorter than one)."""
+    if n_samples < config.nperseg:
+        return 0
+    return (n_samples - config.nperseg) // config.hop + 1
+
+
+@dataclass(frozen=True)
+class WelchChoice:
+    """The Welch settings chosen for a record, and why (see :func:`adapt_welch`)."""
+
+    config: WelchConfig
+    #: ``"configured"`` (the given settings fit the record), ``"shortened"`` (shorter segments
+    #: meet both targets), ``"fewer segments"`` (the resolution target wins over the segment
+    #: count) or ``"coarse"`` (the record is shorter than the resolution target allows).
+    rule: str
+    #: One sentence for summary.json and the log.
+    reason: str
+    #: Segments a batch estimate over the record averages.
+    n_segments_record: int
+
+    def as_dict(self) -> dict[str, object]:
+        c = self.config
+        return {
+            "nperseg": c.nperseg, "noverlap": c.noverlap, "nfft": c.nfft, "window": str(c.window),
+            "symmetric_window": c.symmetric_window, "detrend": c.detrend, "fs_hz": c.fs_hz,
+            "resolution_hz": c.fs_hz / c.nperseg, "bin_spacing_hz": c.df_hz, "segments_averaged": self.n_segments_record,
+            "rule": self.rule, "reason": self.reason,
+        }
+
+
+def adapt_welch(template: WelchConfig, n_samples: int) -> WelchChoice:
+    """Welch settings for a record of ``n_samples``: ``template`` if the record allows it, else shorter.
+
+    The paper's preset (:meth:`WelchConfig.matlab`, 1000 points) needs 4500 samples for 8
+    segments: 4.5 s at 1 kHz but 150 s at 30 Hz, and a 6 s record at 50 Hz has not one segment.
+    The template is kept whenever it gives that many segments (its resolution is the user's
+    choice). Otherwise the candidates are its ``nperseg`` and every power of two below it down to
+    :data:`MIN_NPERSEG`, longest first; the first that gives at least
+    :data:`MIN_AVERAGED_SEGMENTS` segments at a resolution ``fs / nperseg`` of at most
+    :data:`MAX_RESOLUTION_HZ` is used. When none does, resolution wins: the shortest candidate
+    still within the resolution target (most segments, at least one); and when the record is too
+    short even for that (under about a second), the longest candidate that fits once. Window,
+    overlap fraction and detrending are the template's; ``nfft`` follows MATLAB's
+    ``max(256, nperseg)`` when the template zero-pads, else equals ``nperseg``. The template
+    is never lengthened. Raises :class:`ParameterError` for fewer than :data:`MIN_NPERSEG` samples.
+    """
+    if not _is_int(n_samples) or n_samples < 0:
+        raise ParameterError(f"adapt_welch: n_samples must be an integer >= 0, got {n_samples!r}")
+    fs = template.fs_hz
+    k_min = MIN_AVERAGED_SEGMENTS
+    if segments_in(n_samples, template) >= k_min:
+        return WelchChoice(template, "configured", f"the configured {template.nperseg}-point segments give "
+                           f"{segments_in(n_samples, template)} segments over {n_samples} samples",
+                           segments_in(n_samples, template))
+    if n_samples < MIN_NPERSEG:
+        raise ParameterError(
+            f"a record of {n_samples} samples is too short for a PSD: at least {MIN_NPERSEG} samples are needed"
+        )
+    overlap = template.noverlap / template.nperseg
+    pads = template.nfft > template.nperseg
+
+    def candidate(nperseg: int) -> WelchConfig:
+        if nperseg == template.nperseg:
+            return template
+        nfft = max(256, nperseg) if pads else nperseg
+        return dataclasses.replace(template, nperseg=nperseg, noverlap=min(round(nperseg * overlap), nperseg - 1),
+                                   nfft=nfft)
+
+    lengths = [template.nperseg]
+    p = 1 << (template.nperseg - 1).bit_length() - 1 if template.nperseg > 1 else 1
+    if p == template.nperseg:
+        p //= 2
+    while p >= MIN_NPERSEG:
+        lengths.append(p)
+        p //= 2
+    configs = [candidate(n) for n in lengths]
+    counts = [segments_in(n_samples, c) for c in configs]
+    sharp = [fs / c.nperseg <= MAX_RESOLUTION_HZ for c in configs]
+    why = (f"the configured {template.nperseg}-point segments give {counts[0]} segment(s) over {n_samples} samples, "
+           f"fewer than {k_min}")
+    for config, count, ok in zip(configs, counts, sharp, strict=True):
+        if count >= k_min and ok:
+            return WelchChoice(config, "shortened", f"{why}; {config.nperseg}-point segments give {count} at "
+                               f"{fs / config.nperseg:.3g} Hz resolution", count)
+    usable = [(c, n) for c, n, ok in zip(configs, counts, sharp, strict=True) if ok and n >= 1]
+    if usable:
+        config, count = usable[-1]
+        return WelchChoice(config, "fewer segments", f"{why}; {config.nperseg}-point segments keep the resolution at "
+                           f"{fs / config.nperseg:.3g} Hz (<= {MAX_RESOLUTION_HZ:g} Hz) with only {count}", count)
+    fitting = [(c, n) for c, n in zip(configs, counts, strict=True) if n >= 1]
+    config, count = fitting[0]
+    return WelchChoice(config, "coarse", f"{why}; the record is too short for {MAX_RESOLUTION_HZ:g} Hz resolution, "
+                       f"{config.nperseg}-point segments give {fs / config.nperseg:.3g} Hz over {count}", count)
 
 
 class RollingWelch:

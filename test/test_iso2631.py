@@ -12,12 +12,14 @@ from numpy.testing import assert_allclose
 
 from npts_roll.errors import ParameterError
 from npts_roll.iso2631 import (
+    BAND_LIMIT_FRACTION,
     HGCZ_VDV_LOWER_M_S175,
     HGCZ_VDV_UPPER_M_S175,
     MIN_FS_HZ,
     ExposureMeter,
     WeightingFilter,
     analog_weighting,
+    band_limit_hz,
     design_sos,
     hgcz_bounds_m_s2,
     magnitude,
@@ -122,7 +124,7 @@ def test_weighting_names_and_sampling_rates_are_validated() -> None:
         WeightingFilter("Wx", 1000.0)
     with pytest.raises(ParameterError):
         magnitude("W", 1.0)
-    for bad_fs in (MIN_FS_HZ - 1.0, 100.0, 0.0, float("nan"), float("inf")):
+    for bad_fs in (MIN_FS_HZ - 1.0, 10.0, 0.0, float("nan"), float("inf")):
         with pytest.raises(ParameterError):
             WeightingFilter("Wk", bad_fs)
         with pytest.raises(ParameterError):
@@ -131,6 +133,68 @@ def test_weighting_names_and_sampling_rates_are_validated() -> None:
             ExposureMeter(bad_fs, "Wk")
     with pytest.raises(ParameterError):
         WeightingFilter("Wk", 1000.0).push(np.array([1.0, np.inf]))
+
+
+# Rates a real IMU has (30 Hz Husky, 50 Hz Jackal, 100 Hz), and the ISO 8041 table entries each
+# band limit 0.4 fs keeps. 3 %: the documented worst |W| error below 200 Hz is 2.7 %
+# (docs/iso2631.md); the table rounding is < 0.05 %.
+LOW_RATE_TABLE = [
+    pytest.param(fs, name, n, value, decimals, id=f"{fs:g}Hz-{name}-n{n}")
+    for fs in (30.0, 50.0, 100.0)
+    for name, n, value, decimals in ISO8041_TABLE
+    if 10.0 ** (n / 10) <= 0.4 * fs
+]
+
+
+@pytest.mark.parametrize(("fs_hz", "name", "n", "value", "decimals"), LOW_RATE_TABLE)
+def test_below_200_hz_the_weighting_matches_iso8041_up_to_the_band_limit(
+    fs_hz: float, name: str, n: int, value: float, decimals: int
+) -> None:
+    gain = _sine_gain(WeightingFilter(name, fs_hz), 10.0 ** (n / 10))
+    assert gain == pytest.approx(value, rel=0.03)
+
+
+@pytest.mark.parametrize("fs_hz", [20.0, 30.0, 50.0, 100.0, 150.0, 199.0])
+def test_below_200_hz_the_response_tracks_analog_up_to_the_band_limit(fs_hz: float) -> None:
+    for name in ("Wk", "Wd", "Wj"):
+        filt = WeightingFilter(name, fs_hz)
+        assert filt.band_limit_hz == pytest.approx(0.4 * fs_hz, rel=1e-12)
+        f = np.geomspace(0.5, filt.band_limit_hz, 400)
+        err = np.abs(filt.frequency_response(f)) / magnitude(name, f) - 1.0
+        assert np.max(np.abs(err)) < 2.8e-2, name  # docs/iso2631.md: worst 2.7 % (at 199 Hz)
+        for row in filt.sos:
+            assert np.max(np.abs(np.roots(row[3:]))) < 1.0
+
+
+def test_band_limit_and_the_rate_tolerance_at_200_hz() -> None:
+    assert band_limit_hz(1000.0) == 80.0
+    assert band_limit_hz(200.0) == 80.0
+    # A 200 Hz sensor whose stamps say 199.9998 Hz is weighted over the whole band, not refused.
+    assert band_limit_hz(199.9998) == 80.0
+    assert band_limit_hz(150.0) == 60.0
+    assert band_limit_hz(50.0) == 20.0
+    assert BAND_LIMIT_FRACTION * 200.0 == 80.0  # the two rules meet at 200 Hz
+    assert band_limit_hz(MIN_FS_HZ * 0.9999) == pytest.approx(0.4 * MIN_FS_HZ * 0.9999)
+    full = ExposureMeter(199.9998, "Wk")
+    full.push(np.ones(400))
+    assert full.metrics is not None and full.metrics.full_band and full.metrics.band_limit_hz == 80.0
+    flat = ExposureMeter(50.0, None)
+    flat.push(np.ones(10))
+    assert flat.metrics is not None and flat.metrics.band_limit_hz == 25.0 and not flat.metrics.full_band
+
+
+def test_a_4_hz_sine_at_50_hz_has_the_weighted_rms_of_the_iso_table() -> None:
+    # 3.981 Hz (band centre n = 6): |Wk| = 0.9648 in ISO 8041. Ten minutes at 50 Hz; the start-up
+    # transient (slowest pole 0.56 s) adds < 0.1 % of the energy; 3 % is the design bound above.
+    fs_hz, f_hz, amplitude = 50.0, 10.0 ** 0.6, 0.7
+    t = np.arange(round(600 * fs_hz)) / fs_hz
+    meter = ExposureMeter(fs_hz, "Wk")
+    meter.push(amplitude * np.sin(2 * np.pi * f_hz * t))
+    m = meter.metrics
+    assert m is not None
+    assert m.a_w_rms_m_s2 == pytest.approx(0.9648 * amplitude / math.sqrt(2.0), rel=0.03)
+    assert m.band_limit_hz == 20.0
+    assert m.full_band is False
 
 
 FS = 1000.0

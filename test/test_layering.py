@@ -7,7 +7,7 @@ import sys
 
 CORE = ["params", "model", "integrate", "conditioning", "pipeline", "spectra", "iso2631", "monitoring", "bags",
         "cdr", "imu_sim", "roadgen", "makebag", "identify", "fit", "replay", "player", "report", "cmd_model", "cli",
-        "monitor", "topics"]
+        "monitor", "topics", "rate", "resample"]
 
 
 def test_importing_everything_but_the_node_leaves_rclpy_out() -> None:

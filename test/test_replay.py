@@ -108,9 +108,127 @@ def test_a_real_empty_rosbag2_bag_is_a_clear_error(tmp_path: Path) -> None:
     assert "empty" in out.stderr.lower() or "no messages" in out.stderr.lower()
 
 
-def test_demo_command_line_prints_summary_and_report_path(tmp_path: Path) -> None:
+def _named_paths(stdout: str) -> dict[str, Path]:
+    """The final line's ``label: path`` pairs."""
+    words = stdout.strip().splitlines()[-1].split()
+    return {label.rstrip(":"): Path(path) for label, path in zip(words[::2], words[1::2], strict=True)}
+
+
+def test_demo_command_line_prints_summary_and_only_the_files_written(tmp_path: Path) -> None:
     out = cli("replay", str(BUNDLED), "--offline", "--out", str(tmp_path / "demo"), "--no-plot")
     assert out.returncode == 0, out.stderr
     head = out.stdout[: out.stdout.rindex("}") + 1]
     assert json.loads(head)["answered"] > 0
-    assert "report:" in out.stdout
+    # The bundled bag is 500 Hz: the whole ISO band, no warning.
+    assert json.loads(head)["band_limit_hz"] == 80.0
+    assert "warning" not in out.stderr
+    named = _named_paths(out.stdout)
+    assert set(named) == {"summary", "psd", "predictions"}  # no report after --no-plot
+    assert all(p.exists() for p in named.values())  # predictions.mcap is a rosbag2 directory
+    assert not (tmp_path / "demo" / "report.png").exists()
+    out = cli("replay", str(BUNDLED), "--offline", "--out", str(tmp_path / "lean"), "--no-plot", "--no-predictions")
+    assert out.returncode == 0, out.stderr
+    assert set(_named_paths(out.stdout)) == {"summary", "psd"}
+    assert sorted(p.name for p in (tmp_path / "lean").iterdir()) == ["psd.csv", "summary.json"]
+
+
+REAL = REPO / "test" / "data" / "real"
+BAND_WARNING = "ISO 2631-1 metrics cover"
+
+
+@pytest.mark.parametrize(("bag", "fs_hz", "extra"), [("test1.bag", 30.0, ("--no-predictions",)), ("test2.bag", 50.0, ())])
+def test_real_slow_bags_give_predictions_spectra_to_nyquist_and_band_limited_metrics(
+    tmp_path: Path, bag: str, fs_hz: float, extra: tuple[str, ...]
+) -> None:
+    out_dir = tmp_path / "out"
+    out = cli("replay", str(REAL / bag), "--offline", "--out", str(out_dir), *extra)
+    assert out.returncode == 0, out.stderr
+    assert "Traceback" not in out.stderr
+    summary = json.loads((out_dir / "summary.json").read_text())
+    assert summary["answered"] == summary["messages_read"]
+    # Husky 30.01 Hz (stamps 33.32 ms apart), Jackal 50 Hz: the rate to 0.1 %.
+    assert summary["fs_hz"] == pytest.approx(fs_hz, rel=1e-3)
+    # Band limit 0.4 fs (docs/iso2631.md), carried by every metric.
+    assert summary["band_limit_hz"] == pytest.approx(0.4 * summary["fs_hz"], rel=1e-12)
+    for axis in ("patient_vertical", "patient_lateral"):
+        iso = summary["iso2631"][axis]
+        assert iso["band_limit_hz"] == summary["band_limit_hz"] and iso["full_band"] is False
+        for key in ("a_w_rms_m_s2", "vdv_m_s175", "mtvv_exp_m_s2", "crest_factor"):
+            assert np.isfinite(iso[key]) and iso[key] > 0.0, (axis, key)
+    # The PSD axis reaches Nyquist, in summary.json and in psd.csv.
+    psd = np.loadtxt(out_dir / "psd.csv", delimiter=",", skiprows=1)
+    assert summary["psd_max_frequency_hz"] == pytest.approx(summary["fs_hz"] / 2, rel=1e-12)
+    assert psd[-1, 0] == pytest.approx(summary["fs_hz"] / 2, rel=1e-7)  # psd.csv keeps 8 digits
+    assert np.all(np.isfinite(psd)) and np.all(psd[1:, 1:] > 0.0)
+    assert summary["welch"]["rule"] in ("configured", "shortened") and summary["welch"]["reason"]
+    # Floor and unweighted patient r.m.s., mean removed, from the predictions written.
+    assert np.isfinite(summary["floor_vertical_rms_m_s2"]) and summary["floor_vertical_rms_m_s2"] > 0.0
+    assert summary["patient_vertical_rms_m_s2"] > 0.0
+    # The band warning, once, on stderr and in summary.json.
+    assert out.stderr.count(BAND_WARNING) == 1, out.stderr
+    assert sum(BAND_WARNING in w for w in summary["warnings"]) == 1
+    assert f"0.5-{summary['band_limit_hz']:.3g} Hz" in out.stderr
+    named = _named_paths(out.stdout)
+    assert set(named) == {"summary", "psd"} | ({"report"}) | (set() if extra else {"predictions"})
+    assert (out_dir / "report.png").stat().st_size > 0
+
+
+def _subsampled(tmp_path: Path, step_ms: list[int], n: int, *, duration_s: float) -> Path:
+    """A 1 kHz synthetic floor record, kept at the samples ``step_ms`` apart (cycled): real stamps, real data."""
+    src = tmp_path / "src"
+    make_bag(src, BagSpec(duration_s=duration_s, imu_rate_hz=1000.0, measured=False), RollParams(), command="test")
+    with open_bag(src) as s:
+        imu = read_imu(s, "/floor/imu").imu
+    index = np.concatenate(([0], np.cumsum(np.resize(step_ms, n - 1))))
+    index = index[index < len(imu)]
+    sub = imu.select(index)
+    with write_bag(tmp_path / "slow", storage="sqlite3") as sink:
+        sink.add_topic("/floor/imu", "sensor_msgs/msg/Imu")
+        sink.write_raw_batch("/floor/imu", sub.stamp_ns, encode_imu_batch(sub))
+    return tmp_path / "slow"
+
+
+def test_a_6_s_record_at_50_hz_still_has_a_psd_up_to_nyquist(tmp_path: Path) -> None:
+    bag = _subsampled(tmp_path, [20], 300, duration_s=6.5)
+    summary = offline(bag, tmp_path / "out", plot=False, write_mcap=False)
+    assert summary["fs_hz"] == pytest.approx(50.0, rel=1e-12)
+    welch = summary["welch"]
+    # docs/iso2631.md rule: 300 samples give 8 segments of 64 points (0.78 Hz), zero-padded to 256.
+    assert (welch["nperseg"], welch["noverlap"], welch["nfft"]) == (64, 32, 256)
+    assert welch["segments_averaged"] == 8 and welch["rule"] == "shortened"
+    psd = np.loadtxt(tmp_path / "out" / "psd.csv", delimiter=",", skiprows=1)
+    assert psd[-1, 0] == 25.0 and psd.shape[0] == 129
+
+
+def test_jittered_stamps_around_40_hz_give_the_true_rate(tmp_path: Path) -> None:
+    # Samples 22, 22, 22, 34 ms apart: 40 Hz on average, 45.5 Hz by the median interval.
+    bag = _subsampled(tmp_path, [22, 22, 22, 34], 801, duration_s=21.0)
+    summary = offline(bag, tmp_path / "out", plot=False, write_mcap=False)
+    assert summary["fs_hz"] == pytest.approx(40.0, rel=1e-9)
+    assert summary["rate"]["median_rate_hz"] == pytest.approx(1000.0 / 22.0, rel=1e-9)
+    assert summary["band_limit_hz"] == pytest.approx(16.0, rel=1e-9)
+    assert summary["psd_max_frequency_hz"] == pytest.approx(20.0, rel=1e-9)
+
+
+def test_resample_puts_a_slow_real_bag_on_a_uniform_grid_without_widening_the_band(tmp_path: Path) -> None:
+    out = cli("replay", str(REAL / "test2.bag"), "--offline", "--out", str(tmp_path / "r"), "--no-plot",
+              "--no-predictions", "--resample", "200")
+    assert out.returncode == 0, out.stderr
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    info = summary["resample"]
+    assert (info["input_rate_hz"], info["output_rate_hz"], info["up"], info["down"]) == (50.0, 200.0, 4, 1)
+    # 3061 samples over 61.2 s at 50 Hz -> 61.2 s at 200 Hz, both ends included.
+    assert info["samples_out"] == 12241 and info["runs"] == 1 and info["gaps"] == 0
+    assert summary["samples"] == summary["answered"] == 12241 and summary["unaccounted"] == 0
+    assert summary["fs_hz"] == pytest.approx(200.0, rel=1e-9)
+    assert summary["psd_max_frequency_hz"] == pytest.approx(100.0, rel=1e-9)
+    # The sensor measured up to 25 Hz: the metrics still cover 0.5-20 Hz, and say so once.
+    assert summary["band_limit_hz"] == pytest.approx(20.0, rel=1e-9)
+    assert out.stderr.count(BAND_WARNING) == 1
+    assert summary["iso2631"]["patient_vertical"]["band_limit_hz"] == pytest.approx(20.0, rel=1e-9)
+
+
+def test_resample_rejects_a_bad_rate_in_one_line(tmp_path: Path) -> None:
+    out = cli("replay", str(REAL / "test2.bag"), "--offline", "--out", str(tmp_path / "r"), "--resample", "-5")
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and "--resample" in out.stderr

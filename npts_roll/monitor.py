@@ -4,8 +4,8 @@ Everything here is read from the topics alone, through the contract in :mod:`npt
 (names, PSD layout, metric names, diagnostics keys); nothing of the pipeline is imported. The
 subscriber itself lives in :mod:`npts_roll.node` (the one module that imports rclpy) and hands
 plain values to :class:`MonitorView`, which keeps the latest of each topic and formats a report:
-input rate, the patient's weighted r.m.s. and VDV, the PSD peak frequencies, and any
-diagnostics warning.
+input rate, the patient's weighted r.m.s. and VDV with the band they cover (``band 0.5-20 Hz
+(band-limited)`` below 200 Hz), the PSD peak frequencies, and any diagnostics warning.
 """
 
 from __future__ import annotations
@@ -94,6 +94,13 @@ class MonitorView:
         value = self.metrics.get(name, math.nan)
         return "-" if not math.isfinite(value) else format(value, fmt)
 
+    def _band(self, axis: str) -> str:
+        """The band the axis's metrics cover, flagged when it is less than ISO 2631-1's 0.5-80 Hz."""
+        band = self.metrics.get(f"{axis}.band_limit_hz", math.nan)
+        if not math.isfinite(band):
+            return "band -"
+        return f"band 0.5-{band:.3g} Hz" + ("" if band >= 80.0 else " (band-limited)")
+
     def report(self) -> str:
         lines = [time.strftime("%H:%M:%S ") + self._diag_line()]
         for axis, weighting in topics.AXIS_WEIGHTING.items():
@@ -103,6 +110,7 @@ class MonitorView:
                 f"  VDV {self._metric(f'{axis}.vdv_m_s175')} m/s^1.75"
                 f"  MTVV {self._metric(f'{axis}.mtvv_exp_m_s2')} m/s^2"
                 f"  over {self._metric(f'{axis}.duration_s', '.1f')} s  zone {zone or '-'}"
+                f"  {self._band(axis)}"
             )
         peaks = []
         for key in topics.PSD_TOPICS:

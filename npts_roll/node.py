@@ -92,6 +92,7 @@ from . import cdr, topics
 from .conditioning import ConditioningConfig
 from .errors import NptsRollError, ParameterError
 from .integrate import TABLEAUX, IntegratorConfig
+from .iso2631 import FULL_BAND_FS_HZ, ISO_BAND_HZ
 from .monitoring import Monitor
 from .params import ROS_PREFIX, RollParams
 from .pipeline import N_COLS, Counters, Pipeline, Predictions
@@ -518,6 +519,8 @@ class RollNode(Node):
         self._use_orientation = s.conditioning.use_orientation
         self.monitor: Monitor | None = None
         self.monitor_error = ""
+        # The band limit last warned about: the log says once that the metrics cover less than 0.5-80 Hz.
+        self._band_warned_hz: float | None = None
         self._new_monitor()
 
         # Block of answered rows waiting for the monitor (taken by the spectra timer, or by the
@@ -867,6 +870,7 @@ class RollNode(Node):
                 peaks[key] = math.nan
         if not any(m is not None for m in exposure.values()):
             return
+        self._warn_band_limit()
         values: list[float] = []
         for key in topics.METRIC_AXES:
             metrics = exposure.get(key)
@@ -877,6 +881,19 @@ class RollNode(Node):
         msg.header.stamp = _time_msg(self._last_stamp_ns)
         msg.position = values
         self._metrics_pub.publish(msg)
+
+    def _warn_band_limit(self) -> None:
+        """Log once (per band limit) that the ISO 2631-1 metrics cover less than 0.5-80 Hz."""
+        band = self.monitor.band_limit_hz if self.monitor is not None else None
+        if band is None or band >= ISO_BAND_HZ[1] or band == self._band_warned_hz:
+            return
+        self._band_warned_hz = band
+        fs = self.monitor.fs_hz if self.monitor is not None else None
+        self.get_logger().warning(
+            f"ISO 2631-1 metrics cover {ISO_BAND_HZ[0]:g}-{band:.3g} Hz only, not {ISO_BAND_HZ[0]:g}-{ISO_BAND_HZ[1]:g} Hz: "
+            f"floor/imu runs at {fs:.4g} Hz (the whole band needs {FULL_BAND_FS_HZ:g} Hz); vibration/patient carries "
+            f"the band limit as <axis>.band_limit_hz"
+        )
 
     def _psd_message(self, key: str, spectrum: Spectrum) -> Float64MultiArray:
         n = int(spectrum.freq_hz.shape[0])

@@ -17,8 +17,10 @@ samples exactly ``1 / fs_hz`` apart:
    the intermediate grid's rate is chosen so that the output is exactly ``fs_hz``.
    ``resample_poly`` low-passes with a Kaiser-windowed FIR at the lower of the two Nyquist
    frequencies (scipy documentation), so downsampling is anti-aliased and upsampling adds no
-   content above the input's Nyquist frequency. ``padtype="line"`` extends each run by its end
-   trend, so gravity (a 9.8 m/s^2 offset) does not ring at the run ends as zero padding would.
+   content above the input's Nyquist frequency. Each channel's straight-line fit over the run is
+   taken out before and added back after, so gravity (a 9.8 m/s^2 offset) and slow drifts come
+   through exactly instead of meeting the filter's DC ripple and zero padding at the run ends;
+   ``padtype="line"`` extends what is left by its end trend.
 4. Orientation is interpolated component-wise and renormalised (the quaternions of one run
    move slowly against the sample interval); covariances and frame ids come from the nearest
    input sample.
@@ -109,8 +111,18 @@ def resample_imu(imu: ImuBatch, fs_hz: float) -> tuple[ImuBatch, ResampleInfo]:
         t_mid = t0 + np.arange(n_mid) * (1e9 / fs_mid_hz)
         values = np.column_stack((kept.linear_acceleration[rows], kept.angular_velocity[rows], kept.orientation[rows]))
         mid = np.column_stack([np.interp(t_mid, t_ns, values[:, j]) for j in range(values.shape[1])])
-        out = signal.resample_poly(mid, up, down, axis=0, padtype="line") if (up, down) != (1, 1) else mid
-        t_out = t0 + np.arange(out.shape[0]) * (1e9 / float(fs_hz))
+        t_out = t0 + np.arange(-(-mid.shape[0] * up // down)) * (1e9 / float(fs_hz))
+        if (up, down) == (1, 1):
+            out = mid
+        else:
+            # The filter's DC gain is 1 only to its ripple (~1e-4); taking each channel's straight
+            # line out first and adding it back keeps gravity and slow drifts exact.
+            x_mid = (t_mid - t0) * 1e-9
+            x_out = (t_out - t0) * 1e-9
+            slope, offset = np.polyfit(x_mid, mid, 1) if mid.shape[0] > 1 else (np.zeros(mid.shape[1]), mid[0])
+            trend_mid = offset + np.outer(x_mid, slope)
+            trend_out = offset + np.outer(x_out, slope)
+            out = signal.resample_poly(mid - trend_mid, up, down, axis=0, padtype="line") + trend_out
         # resample_poly returns ceil(n up / down) rows; keep those within the run's span.
         inside = t_out <= t_ns[-1]
         t_out, out = t_out[inside], out[inside]

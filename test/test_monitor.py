@@ -85,6 +85,22 @@ def test_view_reports_only_its_node_and_knows_when_it_has_seen_everything() -> N
     assert "npts_vertical 0.00 Hz" in report  # the metric peak (0.0 here) wins over the PSD's own
 
 
+def test_view_shows_the_band_the_metrics_cover() -> None:
+    view = MonitorView()
+    names = topics.metrics_names()
+    values = [0.0] * len(names)
+    values[names.index("vertical.band_limit_hz")] = 20.0  # a 50 Hz IMU
+    values[names.index("lateral.band_limit_hz")] = 80.0
+    view.on_metrics(names, values)
+    lines = view.report().splitlines()
+    vertical = next(line for line in lines if "patient vertical" in line)
+    lateral = next(line for line in lines if "patient lateral" in line)
+    assert vertical.endswith("band 0.5-20 Hz (band-limited)")
+    assert lateral.endswith("band 0.5-80 Hz")
+    view.on_metrics(["vertical.a_w_rms_m_s2"], [0.1])  # an older node: no band published
+    assert next(line for line in view.report().splitlines() if "patient vertical" in line).endswith("band -")
+
+
 # --- live ----------------------------------------------------------------------------------------
 
 NS = "/t_mon"

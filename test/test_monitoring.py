@@ -56,3 +56,32 @@ def test_a_model_restart_restarts_the_spectral_window() -> None:
     after = pred.stamp_ns >= pred.stamp_ns[pred.status != 0][0]
     ref = welch(pred.patient_vertical_m_s2[after], WelchConfig.matlab(1000.0))
     np.testing.assert_allclose(mon.spectra()["patient_vertical"].psd, ref.psd, rtol=1e-10)  # type: ignore[union-attr]
+
+
+def test_live_at_30_hz_with_jittered_stamps_the_rate_segments_and_band_follow_the_record() -> None:
+    pred = predictions(fs_hz=1000.0, seconds=41.0)
+    # Samples 30, 30, 40 ms apart: 100 ms every three samples, 30 Hz; by the median interval it
+    # would be 33.3 Hz. 1200 intervals: a whole number of patterns.
+    index = np.concatenate(([0], np.cumsum(np.resize([30, 30, 40], 1200))))
+    slow = type(pred).from_rows(pred.stamp_ns[index], pred.status[index], pred.raw[index])
+    mon = Monitor()
+    assert mon.band_limit_hz is None and mon.welch_choice is None
+    mon.push(slow)
+    assert mon.fs_hz == pytest.approx(30.0, rel=1e-12)
+    assert mon.rate is not None and mon.rate.median_rate_hz == pytest.approx(1000 / 30, rel=1e-12)
+    # A minute at 30 Hz is 1800 samples: 1000 points give 2 segments, 512 give 6, 256 give
+    # (1800 - 256) // 128 + 1 = 13 >= 8 at 0.117 Hz (docs/iso2631.md, "Spectra").
+    choice = mon.welch_choice
+    assert choice is not None and choice.config.nperseg == 256 and choice.rule == "shortened"
+    spectrum = mon.spectra()["patient_vertical"]
+    assert spectrum is not None and spectrum.freq_hz[-1] == pytest.approx(15.0, rel=1e-12)
+    # Weighted metrics cover 0.5-12 Hz (0.4 fs) and say so.
+    assert mon.band_limit_hz == pytest.approx(12.0, rel=1e-12)
+    vertical = mon.exposure()["patient_vertical"]
+    assert vertical is not None and vertical.band_limit_hz == pytest.approx(12.0) and not vertical.full_band
+
+
+def test_a_given_shorter_segment_is_never_lengthened_live() -> None:
+    mon = Monitor(fs_hz=40.0, welch=WelchConfig(fs_hz=1.0, nperseg=128, noverlap=64, nfft=256, n_segments=8))
+    assert mon.welch is not None and (mon.welch.nperseg, mon.welch.fs_hz) == (128, 40.0)
+    assert mon.welch_choice is not None and mon.welch_choice.rule == "configured"

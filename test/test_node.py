@@ -394,6 +394,8 @@ def test_spectra_decode_to_their_frequency_axis_units_and_the_offline_values(cli
             assert values[f"{axis}.{name}"] == pytest.approx(getattr(ref, name), rel=1e-9), name
         assert topics.decode_enum(f"{axis}.health_zone", values[f"{axis}.health_zone"]) == ref.health_zone
     assert values["psd.floor_vertical.peak_hz"] == 12.0
+    # 256 Hz is above 200 Hz: the whole 0.5-80 Hz band.
+    assert values["vertical.band_limit_hz"] == 80.0 and values["vertical.full_band"] == 1.0
     assert stamp_ns(m) == int(pred.stamp_ns[-1])
 
 
@@ -710,3 +712,46 @@ def test_sigint_exits_cleanly_with_a_final_report(roll_node: NodeProcess, client
     assert f"npts_roll roll_node stopped: received {received}, answered {answered}, rejected nonfinite 3, undecodable 3," \
         in roll_node.output
     assert "Traceback" not in roll_node.output
+
+
+def test_at_50_hz_the_metrics_carry_their_band_limit_and_the_log_says_so_once(
+    harness: Harness, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """In this process, callbacks called directly: a 50 Hz floor IMU gives metrics over 0.5-20 Hz."""
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import Imu
+
+    from npts_roll.node import RollNode
+
+    n = 1500  # 30 s at 50 Hz, heave 4 Hz
+    stamps = T0_NS + np.arange(n, dtype=np.int64) * 20_000_000
+    acc = np.zeros((n, 3))
+    acc[:, 2] = 9.81 + 0.5 * np.sin(2 * np.pi * 4.0 * np.arange(n) / 50.0)
+    node = RollNode(context=harness.context, namespace="/t_slow")
+    try:
+        msg = Imu()
+        for i in range(n):
+            s = int(stamps[i])
+            msg.header.stamp.sec, msg.header.stamp.nanosec = s // 1_000_000_000, s % 1_000_000_000
+            msg.linear_acceleration.z = float(acc[i, 2])
+            node._on_raw(serialize_message(msg))
+        harness.spin_until(lambda: node.pipeline.counters.answered == n, 20.0, "the 50 Hz samples answered")
+        node._on_psd_timer()
+        node._on_psd_timer()
+        values = dict(zip(node._metrics_msg.name, node._metrics_msg.position, strict=True))
+        for axis in topics.METRIC_AXES.values():
+            assert values[f"{axis}.band_limit_hz"] == pytest.approx(20.0, rel=1e-9)  # 0.4 fs
+            assert values[f"{axis}.full_band"] == 0.0
+        # The same numbers as the offline monitor on the same samples (rounding only).
+        offline = Monitor()
+        offline.push(Pipeline().push_batch(stamps, acc, np.zeros((n, 3)))[1])
+        ref = offline.exposure()["patient_vertical"]
+        assert ref is not None and ref.a_w_rms_m_s2 > 0.0
+        assert values["vertical.a_w_rms_m_s2"] == pytest.approx(ref.a_w_rms_m_s2, rel=1e-9)
+        assert node.monitor is not None and node.monitor.fs_hz == pytest.approx(50.0, rel=1e-12)
+        psd = node._psd_msgs["floor_vertical"]
+        assert psd.data[psd.layout.dim[1].size - 1] == pytest.approx(25.0, rel=1e-12)  # up to Nyquist
+        err = capfd.readouterr().err
+        assert err.count("ISO 2631-1 metrics cover 0.5-20 Hz only") == 1, err
+    finally:
+        node.destroy_node()

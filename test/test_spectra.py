@@ -13,7 +13,7 @@ from numpy.testing import assert_allclose
 from scipy import signal
 
 from npts_roll.errors import ParameterError
-from npts_roll.spectra import RollingWelch, Spectrum, WelchConfig, welch
+from npts_roll.spectra import RollingWelch, Spectrum, WelchConfig, adapt_welch, segments_in, welch
 
 FS_HZ = 1000.0
 # Same arithmetic in a different order (running sum vs numpy mean, numpy vs scipy FFT): the
@@ -283,3 +283,48 @@ def test_memory_stays_constant_while_streaming() -> None:
     finally:
         tracemalloc.stop()
     assert after - before < 64_000
+
+
+# --- segments that fit the record (adapt_welch) ---------------------------------------------------
+
+
+def test_the_preset_is_kept_while_the_record_gives_eight_segments() -> None:
+    preset = WelchConfig.matlab(1000.0)
+    # (4500 - 1000) // 500 + 1 = 8 segments.
+    choice = adapt_welch(preset, 4500)
+    assert choice.config is preset and choice.rule == "configured" and choice.n_segments_record == 8
+    assert segments_in(4500, preset) == 8 and segments_in(999, preset) == 0
+
+
+def test_a_6_s_record_at_50_hz_gets_eight_64_point_segments() -> None:
+    # 300 samples: 512 and 256 points give 0 and 1 segments, 128 gives (300-128)//64+1 = 3, 64 gives
+    # (300-64)//32+1 = 8 at 50/64 = 0.78 Hz <= 1 Hz; MATLAB pads to max(256, 64).
+    choice = adapt_welch(WelchConfig.matlab(50.0), 300)
+    c = choice.config
+    assert (c.nperseg, c.noverlap, c.nfft, c.window, c.symmetric_window, c.detrend) == (64, 32, 256, "hamming", True, "none")
+    assert choice.rule == "shortened" and choice.n_segments_record == 8
+    spec = welch(np.random.default_rng(6).standard_normal(300), c)
+    assert spec.freq_hz[-1] == 25.0 and spec.n_segments == 8
+
+
+def test_resolution_wins_over_the_segment_count_and_a_tiny_record_is_coarse() -> None:
+    # 3000 samples at 1 kHz: the preset gives 5 segments; 512 points would give 10 but at 1.95 Hz.
+    choice = adapt_welch(WelchConfig.matlab(1000.0), 3000)
+    assert choice.rule == "fewer segments" and choice.config.nperseg == 1000 and choice.n_segments_record == 5
+    # 30 samples at 20 Hz: 1 Hz needs 20-point segments, and 32 do not fit; 16 points (1.25 Hz) fit twice.
+    choice = adapt_welch(WelchConfig.matlab(20.0), 30)
+    assert choice.rule == "coarse" and choice.config.nperseg == 16 and choice.n_segments_record == 2
+    with pytest.raises(ParameterError, match="too short"):
+        adapt_welch(WelchConfig.matlab(20.0), 15)
+    with pytest.raises(ParameterError):
+        adapt_welch(WelchConfig.matlab(20.0), -1)
+
+
+def test_a_template_without_padding_keeps_none_and_its_overlap_fraction() -> None:
+    template = WelchConfig(50.0, nperseg=400, noverlap=100, nfft=400, window="hann", symmetric_window=False,
+                           detrend="constant")
+    choice = adapt_welch(template, 600)
+    # 400 gives 1 segment; 256 (hop 192): 2; 128 (hop 96): 5; 64 (hop 48): (600-64)//48+1 = 12.
+    c = choice.config
+    assert (c.nperseg, c.noverlap, c.nfft, c.window, c.detrend) == (64, 16, 64, "hann", "constant")
+    assert choice.as_dict()["resolution_hz"] == 50.0 / 64

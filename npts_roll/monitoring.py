@@ -80,6 +80,8 @@ class Monitor:
         self._n_segments = n_segments
         self._exposure_duration_s = exposure_duration_s
         self._pending: list[Predictions] = []
+        #: Why there are no exposure meters (a rate below the ISO 2631-1 minimum), else "".
+        self.exposure_note = ""
         self._fs_hz: float | None = None
         self._rate: RateEstimate | None = None
         self._choice: WelchChoice | None = None
@@ -110,8 +112,7 @@ class Monitor:
     @property
     def band_limit_hz(self) -> float | None:
         """Top of the band the weighted exposure covers [Hz] (80 from 200 Hz up); None before the rate."""
-        meters = [m for name, m in self._meters.items() if EXPOSURES[name][1] != "none"]
-        return min(m.band_limit_hz for m in meters) if meters else None
+        return min((m.band_limit_hz for m in self._meters.values()), default=None)
 
     def _configure(self, fs_hz: float) -> None:
         if self._welch_template is not None:
@@ -122,10 +123,15 @@ class Monitor:
         config = self._choice.config
         self._fs_hz = fs_hz
         self._rolling = {name: RollingWelch(config, units=units, label=name) for name, (_, units) in SPECTRA.items()}
-        self._meters = {
-            name: ExposureMeter(fs_hz, weighting, exposure_duration_s=self._exposure_duration_s)
-            for name, (_, weighting) in EXPOSURES.items()
-        }
+        try:
+            self._meters = {
+                name: ExposureMeter(fs_hz, weighting, exposure_duration_s=self._exposure_duration_s)
+                for name, (_, weighting) in EXPOSURES.items()
+            }
+            self.exposure_note = ""
+        except ParameterError as exc:  # below 20 Hz: spectra yes, ISO 2631-1 metrics no
+            self._meters = {}
+            self.exposure_note = str(exc)
 
     def reset(self) -> None:
         """Forget spectra and exposure (a new recording)."""
@@ -162,8 +168,8 @@ class Monitor:
                     rolling.reset()
             for name, (attr, _) in SPECTRA.items():
                 self._rolling[name].push(getattr(pred, attr)[lo:hi])
-        for name, (attr, _) in EXPOSURES.items():
-            self._meters[name].push(getattr(pred, attr))
+        for name, meter in self._meters.items():
+            meter.push(getattr(pred, EXPOSURES[name][0]))
 
     def spectra(self) -> dict[str, Spectrum | None]:
         if not self._rolling:
@@ -171,5 +177,5 @@ class Monitor:
         return {name: rolling.spectrum for name, rolling in self._rolling.items()}
 
     def exposure(self) -> dict[str, ExposureMetrics | None]:
-        """Metrics per axis; None before the first sample."""
-        return {name: meter.metrics for name, meter in self._meters.items()}
+        """Metrics per axis; None before the first sample, or when the rate is too low to weight."""
+        return {name: (self._meters[name].metrics if name in self._meters else None) for name in EXPOSURES}

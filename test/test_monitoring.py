@@ -85,3 +85,16 @@ def test_a_given_shorter_segment_is_never_lengthened_live() -> None:
     mon = Monitor(fs_hz=40.0, welch=WelchConfig(fs_hz=1.0, nperseg=128, noverlap=64, nfft=256, n_segments=8))
     assert mon.welch is not None and (mon.welch.nperseg, mon.welch.fs_hz) == (128, 40.0)
     assert mon.welch_choice is not None and mon.welch_choice.rule == "configured"
+
+
+def test_below_20_hz_the_spectra_go_on_and_the_metrics_say_why_they_are_off() -> None:
+    pred = predictions(fs_hz=1000.0, seconds=30.0)
+    index = np.arange(0, len(pred), 100)  # 10 Hz
+    slow = type(pred).from_rows(pred.stamp_ns[index], pred.status[index], pred.raw[index])
+    mon = Monitor()
+    mon.push(slow)
+    assert mon.fs_hz == pytest.approx(10.0, rel=1e-12)
+    assert mon.exposure() == {"patient_vertical": None, "patient_lateral": None}
+    assert mon.band_limit_hz is None and "20 Hz minimum" in mon.exposure_note
+    spectrum = mon.spectra()["floor_vertical"]
+    assert spectrum is not None and spectrum.freq_hz[-1] == pytest.approx(5.0, rel=1e-12)

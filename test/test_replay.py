@@ -232,3 +232,46 @@ def test_resample_rejects_a_bad_rate_in_one_line(tmp_path: Path) -> None:
     out = cli("replay", str(REAL / "test2.bag"), "--offline", "--out", str(tmp_path / "r"), "--resample", "-5")
     assert out.returncode == 2 and "Traceback" not in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1 and "--resample" in out.stderr
+
+
+def test_below_20_hz_there_are_predictions_and_spectra_but_no_metrics(tmp_path: Path) -> None:
+    bag = _subsampled(tmp_path, [100], 300, duration_s=31.0)  # 10 Hz, 30 s
+    out = cli("replay", str(bag), "--offline", "--out", str(tmp_path / "out"), "--no-predictions")
+    assert out.returncode == 0, out.stderr
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["answered"] == 300 and summary["fs_hz"] == pytest.approx(10.0, rel=1e-12)
+    assert summary["iso2631"] == {"patient_vertical": None, "patient_lateral": None}
+    assert summary["band_limit_hz"] is None
+    assert summary["psd_max_frequency_hz"] == pytest.approx(5.0, rel=1e-12)
+    assert out.stderr.count("no ISO 2631-1 metrics") == 1 and "Traceback" not in out.stderr
+    assert (tmp_path / "out" / "report.png").stat().st_size > 0
+
+
+def test_progress_shows_on_a_terminal_and_stays_quiet_in_a_pipe(tmp_path: Path) -> None:
+    import os
+    import pty
+
+    master, slave = pty.openpty()
+    try:
+        proc = subprocess.run([sys.executable, "-m", "npts_roll.cli", "replay", str(BUNDLED), "--offline", "--out",
+                               str(tmp_path / "tty"), "--no-plot", "--no-predictions"],
+                              stdout=subprocess.PIPE, stderr=slave, text=True, timeout=300)
+        os.close(slave)
+        chunks = []
+        while True:
+            try:
+                data = os.read(master, 65536)
+            except OSError:  # EIO once the pty is drained and closed
+                break
+            if not data:
+                break
+            chunks.append(data)
+    finally:
+        os.close(master)
+    assert proc.returncode == 0
+    tty_err = b"".join(chunks).decode()
+    assert "running the model on 30000 samples" in tty_err and "analysing 30000 predictions" in tty_err
+    assert tty_err.rstrip().endswith("done")
+    # The same run into a pipe (a test, a log): a short run prints nothing at all.
+    piped = cli("replay", str(BUNDLED), "--offline", "--out", str(tmp_path / "pipe"), "--no-plot", "--no-predictions")
+    assert piped.returncode == 0 and piped.stderr == ""

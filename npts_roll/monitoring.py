@@ -148,7 +148,9 @@ class Monitor:
             stamps = np.concatenate([p.stamp_ns for p in self._pending])
             if stamps.size < RATE_ESTIMATE_SAMPLES:
                 return
-            self._rate = estimate_rate_hz(stamps)
+            # Exactly the first RATE_ESTIMATE_SAMPLES stamps, however they were chunked: the node
+            # (fed per timer tick) and an offline monitor (fed one block) then agree to the bit.
+            self._rate = estimate_rate_hz(stamps[:RATE_ESTIMATE_SAMPLES])
             self._configure(self._rate.rate_hz)
             pending, self._pending = self._pending, []
             for p in pending:

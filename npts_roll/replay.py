@@ -5,11 +5,18 @@ in-process, deterministically and as fast as the machine allows, and writes:
 
 * ``DIR/predictions.mcap``: the node's per-sample output topics (``/npts/accel``,
   ``/patient/accel``, ``/npts/state``), stamped with the input stamps;
-* ``DIR/psd.csv``: whole-record Welch PSDs (the paper's settings) of NPTS vertical, NPTS roll,
-  patient vertical and floor vertical, plus the measured ones when the bag has body IMUs;
+* ``DIR/psd.csv``: whole-record Welch PSDs of NPTS vertical, NPTS roll, patient vertical and
+  floor vertical, plus the measured ones when the bag has body IMUs, up to Nyquist: the paper's
+  settings where the record allows, shorter segments otherwise (:func:`~npts_roll.spectra.adapt_welch`);
 * ``DIR/summary.json``: messages read, accepted, rejected by cause, outputs written, wall time
-  and real-time factor, PSD peak frequencies and ISO 2631-1 metrics;
-* ``DIR/report.png``: the PSDs like the paper's Fig. 5, measured spectra overlaid.
+  and real-time factor, the rate estimate (``rate``), the Welch settings and why (``welch``),
+  PSD peak frequencies, ISO 2631-1 metrics with the band they cover (``band_limit_hz``), the floor
+  vertical and unweighted patient r.m.s., ``resample`` and ``warnings``, and the ``files`` written;
+* ``DIR/report.png``: the PSDs like the paper's Fig. 5, measured spectra overlaid, the floor
+  (input) PSD, the ISO 2631-1 box and the band above the band limit shaded.
+
+Below 200 Hz the ISO 2631-1 metrics are band-limited (0.4 fs) and one warning on stderr says so;
+progress goes to stderr on a terminal, or after :data:`PROGRESS_QUIET_S` otherwise.
 
 Live (the default) publishes the bag's messages as ``ros2 bag play`` would: raw CDR, timed by the
 recorded receive times, for a running ``roll_node`` to answer (see :mod:`npts_roll.player`).

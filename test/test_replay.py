@@ -49,6 +49,12 @@ def test_offline_replay_of_the_bundled_bag_writes_everything_and_loses_nothing(t
     psd = np.loadtxt(tmp_path / "out" / "psd.csv", delimiter=",", skiprows=1)
     assert psd.shape[0] == 513 and np.all(np.isfinite(psd))
     assert len(pred) == summary["answered"]
+    # 500 Hz, 60 s: the paper's preset over the whole ISO band, and the r.m.s. of what was predicted.
+    welch = summary["welch"]
+    assert (welch["nperseg"], welch["noverlap"], welch["nfft"], welch["rule"]) == (1000, 500, 1024, "configured")
+    assert summary["band_limit_hz"] == 80.0 and summary["warnings"] == []
+    assert summary["floor_vertical_rms_m_s2"] == pytest.approx(float(np.std(pred.floor_vertical_m_s2)), rel=1e-9)
+    assert summary["patient_vertical_rms_m_s2"] == pytest.approx(float(np.std(pred.patient_vertical_m_s2)), rel=1e-9)
 
 
 def test_bad_samples_in_a_bag_are_counted_not_lost(tmp_path: Path) -> None:

@@ -159,21 +159,34 @@ class MeasuredChannels:
         }
 
 
+def _output_of(key: str) -> str:
+    """The output a summary key is about (``patient_lateral_rms_m_s2`` -> ``patient_lateral``), or ``""``."""
+    for name in OUTPUT_INPUTS:
+        if key == name or key.startswith(name + "_"):
+            return name
+    return ""
+
+
 def null_unmeasured(summary: MutableMapping[str, object], channels: MeasuredChannels) -> list[str]:
     """Set to None every summary entry that depends on a channel not measured; returns their paths.
 
     Applies to each section (a dict) of ``summary`` keyed by output names (``psd_peak_hz``,
-    ``iso2631`` and any added later), except sections of body-IMU measurements. Adds
+    ``iso2631`` and any added later), except sections of body-IMU measurements, and to top-level
+    entries named after one output (``floor_vertical_rms_m_s2``). Adds
     ``summary["measured_channels"]``.
     """
     nulled: list[str] = []
     if not channels.complete:
         for section, value in summary.items():
-            if section in _MEASURED_SECTIONS or not isinstance(value, dict):
+            if section in _MEASURED_SECTIONS:
                 continue
-            for key in value:
-                if key in OUTPUT_INPUTS and not channels.measures(key) and value[key] is not None:
-                    value[key] = None
-                    nulled.append(f"{section}.{key}")
+            if isinstance(value, dict):
+                for key in value:
+                    if key in OUTPUT_INPUTS and not channels.measures(key) and value[key] is not None:
+                        value[key] = None
+                        nulled.append(f"{section}.{key}")
+            elif value is not None and not channels.measures(_output_of(section)):
+                summary[section] = None  # a top-level number of one output, like patient_lateral_rms_m_s2
+                nulled.append(section)
     summary["measured_channels"] = channels.as_dict()
     return nulled

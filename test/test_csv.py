@@ -148,9 +148,12 @@ def test_null_unmeasured_sets_only_the_dependent_entries_to_none() -> None:
         "measured_psd_peak_hz": {"npts_roll": 4.1},
         "iso2631": {"patient_vertical": {"a_w_rms_m_s2": 1.0}, "patient_lateral": {"a_w_rms_m_s2": 0.2}},
         "fs_hz": 400.0,
+        "patient_lateral_rms_m_s2": 0.003,
+        "patient_vertical_rms_m_s2": 1.1,
     }
     nulled = null_unmeasured(summary, MeasuredChannels(heave=True, sway=True, roll=False, reasons={"roll": "no gyro"}))
-    assert sorted(nulled) == ["iso2631.patient_lateral", "psd_peak_hz.npts_roll"]
+    assert sorted(nulled) == ["iso2631.patient_lateral", "patient_lateral_rms_m_s2", "psd_peak_hz.npts_roll"]
+    assert summary["patient_vertical_rms_m_s2"] == 1.1 and summary["fs_hz"] == 400.0
     assert summary["psd_peak_hz"] == {"npts_vertical": 8.0, "npts_roll": None, "patient_vertical": 8.0, "floor_vertical": 8.0}
     assert summary["iso2631"] == {"patient_vertical": {"a_w_rms_m_s2": 1.0}, "patient_lateral": None}
     assert summary["measured_psd_peak_hz"] == {"npts_roll": 4.1}  # a body IMU measured it: kept
@@ -166,6 +169,7 @@ def _assert_no_roll_outputs(summary: dict[str, object]) -> None:
     channels = summary["measured_channels"]
     assert channels["roll"] is False and channels["heave"] is True  # type: ignore[index]
     assert "npts_roll" in channels["outputs_not_measured"]  # type: ignore[index]
+    assert summary["patient_lateral_rms_m_s2"] is None and summary["floor_vertical_rms_m_s2"] > 0.5  # type: ignore[operator]
 
 
 def test_offline_csv_without_gyro_nulls_roll_outputs_and_prints_nothing_else(tmp_path: Path) -> None:

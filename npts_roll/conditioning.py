@@ -44,13 +44,22 @@ OUT_OF_ORDER = 4
 GAP_RESET = 5
 BACKJUMP_RESET = 6
 DIVERGED_RESET = 7  # the integration left the finite numbers (an input far outside the model's range)
+BAD_STAMP = 8  # a header stamp before the epoch (a flipped sign bit): no time to place the sample at
 #: Name of each code, for counters, summaries and diagnostics.
 STATUS_NAMES = ("accepted", "nonfinite", "saturated", "duplicate", "out_of_order", "gap_reset", "backjump_reset",
-                "diverged_reset")
+                "diverged_reset", "bad_stamp")
+#: Codes of samples rejected before the model (each counted under its name).
+REJECTED = (NONFINITE, SATURATED, DUPLICATE, OUT_OF_ORDER, BAD_STAMP)
 #: Codes whose sample produced an output (a reset restarts the model at that sample).
 ANSWERED = (ACCEPTED, GAP_RESET, BACKJUMP_RESET, DIVERGED_RESET)
 
 SENSOR_FRAMES = ("flu", "frd")
+#: ``none``: the configured mounting is used as it is; ``auto``: a small residual tilt (roll and
+#: pitch, up to :data:`LEVEL_MAX_TILT_DEG`) measured from gravity is removed (docs/model.md).
+LEVEL_MODES = ("none", "auto")
+#: Largest tilt ``level: auto`` removes [deg]; a larger one is a mounting to configure (the
+#: gravity check names it), not a tilt to level, because forward cannot be told from gravity.
+LEVEL_MAX_TILT_DEG = 10.0
 
 
 @dataclass(frozen=True)
@@ -67,6 +76,11 @@ class ConditioningConfig:
     highpass_hz: float = 0.05
     #: Take the floor roll from the message's orientation when it carries one.
     use_orientation: bool = False
+    #: Remove a small mounting tilt measured from gravity: none (default) or auto (offline from the
+    #: whole record, live from the first level_window_s of samples).
+    level: str = "none"
+    #: Live levelling: seconds of samples averaged before the tilt is measured and removed.
+    level_window_s: float = 10.0
     #: A forward gap longer than this restarts the model; so does a backward jump longer than it.
     sensor_timeout_s: float = 0.1
     #: Samples with any |specific force| component at or above this are rejected as saturated.
@@ -87,6 +101,10 @@ class ConditioningConfig:
             raise ParameterError(
                 f"highpass_hz must be within 0.001..1 Hz (below the 1 Hz band of interest), got {self.highpass_hz!r}"
             )
+        if self.level not in LEVEL_MODES:
+            raise ParameterError(f"level must be one of {', '.join(LEVEL_MODES)}, got {self.level!r}")
+        if not _finite(self.level_window_s) or not 1.0 <= self.level_window_s <= 600.0:
+            raise ParameterError(f"level_window_s must be within 1..600 s, got {self.level_window_s!r}")
         if not _finite(self.sensor_timeout_s) or not 0.0 < self.sensor_timeout_s <= 10.0:
             raise ParameterError(f"sensor_timeout_s must be within (0, 10] s, got {self.sensor_timeout_s!r}")
         for name in ("accel_saturation_m_s2", "gyro_saturation_rad_s", "g_m_s2"):
@@ -124,12 +142,15 @@ def sensor_to_sae(cfg: ConditioningConfig) -> np.ndarray:
     return np.ascontiguousarray(FLU_TO_SAE @ r_mount @ sensor_to_flu)
 
 
-def orientation_roll_rad(quat_xyzw: np.ndarray, cfg: ConditioningConfig) -> np.ndarray:
+def orientation_roll_rad(
+    quat_xyzw: np.ndarray, cfg: ConditioningConfig, vehicle_from_sensor: np.ndarray | None = None
+) -> np.ndarray:
     """Floor roll (SAE sign, equal to the FLU sign) from sensor orientations (N, 4) xyzw.
 
     The orientation gives the sensor in a z-up world frame; composing with the inverse mounting
     gives the vehicle's attitude, whose roll is atan2(R[2, 1], R[2, 2]). A non-finite or all-zero
-    quaternion yields NaN ("not provided").
+    quaternion yields NaN ("not provided"). ``vehicle_from_sensor`` (FLU vehicle from sensor
+    axes) replaces the configured one, for a mounting corrected by levelling.
     """
     q = np.atleast_2d(np.asarray(quat_xyzw, dtype=np.float64))
     x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
@@ -147,8 +168,9 @@ def orientation_roll_rad(quat_xyzw: np.ndarray, cfg: ConditioningConfig) -> np.n
     rot[:, 2, 0] = 2 * (x * z - y * w)
     rot[:, 2, 1] = 2 * (y * z + x * w)
     rot[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    sensor_to_flu = FLU_TO_SAE if cfg.sensor_frame == "frd" else np.eye(3)
-    vehicle_from_sensor = rotation_rpy(cfg.mount_roll_rad, cfg.mount_pitch_rad, cfg.mount_yaw_rad) @ sensor_to_flu
+    if vehicle_from_sensor is None:
+        sensor_to_flu = FLU_TO_SAE if cfg.sensor_frame == "frd" else np.eye(3)
+        vehicle_from_sensor = rotation_rpy(cfg.mount_roll_rad, cfg.mount_pitch_rad, cfg.mount_yaw_rad) @ sensor_to_flu
     world_from_vehicle = rot @ vehicle_from_sensor.T
     roll = np.arctan2(world_from_vehicle[:, 2, 1], world_from_vehicle[:, 2, 2])
     roll[~(np.isfinite(norm) & (norm > 0.5))] = np.nan

@@ -28,16 +28,20 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from . import gravity
 from .conditioning import (
     ACCEPTED,
     ANSWERED,
     BACKJUMP_RESET,
+    BAD_STAMP,
     CF_TIMEOUT,
     CS_SIZE,
     DIVERGED_RESET,
     DUPLICATE,
     GAP_RESET,
+    LEVEL_MAX_TILT_DEG,
     OUT_OF_ORDER,
+    REJECTED,
     STATUS_NAMES,
     ConditioningConfig,
     condition_start,
@@ -46,6 +50,8 @@ from .conditioning import (
     screen,
 )
 from .errors import ParameterError
+from .frames import FLU_TO_SAE
+from .gravity import GravityCheck
 from .integrate import TABLEAUX, IntegratorConfig, advance
 from .model import RELATIVE, equilibrium_into, outputs
 from .params import RollParams
@@ -58,6 +64,18 @@ N_COLS = 18
 
 # Kernel integer state: [started, last stamp ns, substeps taken].
 IS_STARTED, IS_LAST_NS, IS_STEPS = range(3)
+
+# Running gravity estimate: [samples, mean SAE specific force x, y, z, seconds covered]. A
+# first-order low-pass of the mounted specific force over answered samples, started as a running
+# mean (gain max(alpha, 1/n)) like the bias estimator; restarts of the model do not reset it,
+# because it is about the mounting, not the stream.
+GS_N, GS_FX, GS_FY, GS_FZ, GS_SPAN = range(5)
+GS_SIZE = 5
+#: Time constant of the running gravity estimate [s]: long against manoeuvres (a few seconds of
+#: braking or a bend move it by a fraction), short enough to see a wrong mounting within a minute.
+GRAVITY_TAU_S = 10.0
+#: Seconds of samples before the live gravity check speaks.
+GRAVITY_MIN_S = 5.0
 
 
 @njit(cache=True)
@@ -79,11 +97,14 @@ def process(  # pragma: no cover - compiled
     w_prev: np.ndarray,
     status: np.ndarray,
     out: np.ndarray,
+    gs: np.ndarray,
+    gravity_tau_s: float,
 ) -> None:
     """Screen, condition and integrate samples in order, carrying all state in the arrays.
 
     For sample i, ``status[i]`` gets its outcome code and, when it is answered, ``out[i]`` the
-    state, outputs and inputs at its stamp; rows of rejected samples are left untouched.
+    state, outputs and inputs at its stamp; rows of rejected samples are left untouched. ``gs``
+    is the running gravity estimate (``GS_*``), updated by every answered sample.
     """
     f = np.zeros(3)
     om = np.zeros(3)
@@ -94,6 +115,11 @@ def process(  # pragma: no cover - compiled
     ws = np.zeros(6)
     timeout_ns = cfg[CF_TIMEOUT] * 1e9
     for i in range(stamp_ns.shape[0]):
+        if stamp_ns[i] < 0:
+            # Before the epoch: a corrupt stamp (a flipped sign bit), not a time to place the
+            # sample at; outputs stamped with it could not be written to a bag.
+            status[i] = BAD_STAMP
+            continue
         for j in range(3):
             f[j] = rot[j, 0] * acc[i, 0] + rot[j, 1] * acc[i, 1] + rot[j, 2] * acc[i, 2]
             om[j] = rot[j, 0] * gyro[i, 0] + rot[j, 1] * gyro[i, 1] + rot[j, 2] * gyro[i, 2]
@@ -117,6 +143,17 @@ def process(  # pragma: no cover - compiled
             elif gap > timeout_ns:
                 code = GAP_RESET
                 restart = True
+        n_g = gs[GS_N] + 1.0
+        gs[GS_N] = n_g
+        gain_g = 1.0 / n_g
+        if not restart:
+            interval_g = (stamp_ns[i] - istate[IS_LAST_NS]) * 1e-9
+            gs[GS_SPAN] += interval_g
+            alpha = 1.0 - math.exp(-interval_g / gravity_tau_s)
+            if alpha > gain_g:
+                gain_g = alpha
+        for j in range(3):
+            gs[GS_FX + j] += gain_g * (f[j] - gs[GS_FX + j])
         if restart:
             condition_start(f, om, theta_o[i], cfg, cs, w)
             equilibrium_into(w, p, RELATIVE, x)
@@ -162,7 +199,7 @@ class Counters:
 
     @property
     def rejected(self) -> dict[str, int]:
-        return {k: v for k, v in self.by_status.items() if k in ("nonfinite", "saturated", "duplicate", "out_of_order")}
+        return {STATUS_NAMES[c]: self.by_status[STATUS_NAMES[c]] for c in REJECTED}
 
     @property
     def resets(self) -> dict[str, int]:
@@ -243,7 +280,14 @@ def _check_step(params: RollParams, integrator: IntegratorConfig) -> None:
 
 
 class Pipeline:
-    """Floor IMU samples in, predictions out. Never raises on bad data, never emits NaN."""
+    """Floor IMU samples in, predictions out. Never raises on bad data, never emits NaN.
+
+    With ``conditioning.level == "auto"`` a small mounting tilt is removed once (docs/model.md):
+    a :meth:`push_batch` on a fresh pipeline that covers ``level_window_s`` levels from the
+    robust mean of that batch before running it (the offline replay: the whole record); otherwise
+    the running gravity estimate of the first ``level_window_s`` of samples is used, from the
+    first push after it is full (live), and the model restarts from equilibrium there.
+    """
 
     def __init__(
         self,
@@ -272,6 +316,12 @@ class Pipeline:
         self._one_theta = np.full(1, np.nan)
         self._one_status = np.zeros(1, dtype=np.int8)
         self._one_out = np.zeros((1, N_COLS))
+        self._gs = np.zeros(GS_SIZE)
+        self._level_pending = self.conditioning.level == "auto"
+        #: Roll and pitch [rad] removed by levelling, once it has been applied.
+        self.level_rpy_rad: tuple[float, float] | None = None
+        #: What levelling did, for the log and summaries ("" until it has decided).
+        self.level_note = ""
 
     # --- state ---------------------------------------------------------------------------------
 
@@ -284,10 +334,49 @@ class Pipeline:
         """Forget the stream: the next sample restarts from equilibrium (counters are kept)."""
         self._istate[:] = 0
 
+    @property
+    def vehicle_from_sensor(self) -> np.ndarray:
+        """FLU vehicle axes from the sensor's reported axes, as used now (levelling included)."""
+        return FLU_TO_SAE @ self._rot
+
+    def gravity_up_sensor(self) -> np.ndarray | None:
+        """Running mean specific force in the sensor's axes [m/s^2]; None before GRAVITY_MIN_S."""
+        if self._gs[GS_SPAN] < GRAVITY_MIN_S:
+            return None
+        return self._rot.T @ self._gs[GS_FX:GS_FZ + 1]
+
+    def gravity_check(self) -> GravityCheck | None:
+        """The mounting check on the running estimate (live); None until it has enough samples."""
+        up = self.gravity_up_sensor()
+        if up is None or not float(np.linalg.norm(up)) > 0.0:
+            return None
+        return gravity.check(up, self.conditioning, vehicle_from_sensor_axes=self.vehicle_from_sensor)
+
+    def _level(self, up_sensor: np.ndarray | None) -> None:
+        """Remove the tilt of ``up_sensor`` (sensor axes) from the mounting, once, if it is small."""
+        self._level_pending = False
+        if up_sensor is None or not float(np.linalg.norm(up_sensor)) > 0.0:
+            self.level_note = "not levelled: no usable samples"
+            return
+        up = self.vehicle_from_sensor @ up_sensor
+        tilt_deg = math.degrees(math.acos(max(-1.0, min(1.0, float(up[2] / np.linalg.norm(up))))))
+        if tilt_deg > LEVEL_MAX_TILT_DEG:
+            self.level_note = (f"not levelled: the tilt of {tilt_deg:.1f} deg is more than {LEVEL_MAX_TILT_DEG:g} deg, "
+                               "a mounting to configure (see the gravity check)")
+            return
+        roll, pitch = gravity.level_rpy(up)
+        # v_vehicle = L R_mount S v_sensor, L applied in FLU: in SAE it is F L F.
+        self._rot = np.ascontiguousarray(FLU_TO_SAE @ gravity.level_matrix(up) @ FLU_TO_SAE @ self._rot)
+        self.level_rpy_rad = (roll, pitch)
+        self.level_note = (f"levelled: removed a tilt of {tilt_deg:.2f} deg (roll {math.degrees(roll):+.2f} deg, "
+                           f"pitch {math.degrees(pitch):+.2f} deg)")
+        self._gs[:] = 0.0  # the check now measures what is left
+        self._istate[IS_STARTED] = 0  # the model restarts from equilibrium on the levelled inputs
+
     def _theta(self, orientation_xyzw: np.ndarray | None, n: int) -> np.ndarray:
         if orientation_xyzw is None or not self.conditioning.use_orientation:
             return np.full(n, np.nan)
-        return np.ascontiguousarray(orientation_roll_rad(orientation_xyzw, self.conditioning))
+        return np.ascontiguousarray(orientation_roll_rad(orientation_xyzw, self.conditioning, self.vehicle_from_sensor))
 
     # --- pushing -------------------------------------------------------------------------------
 
@@ -303,11 +392,14 @@ class Pipeline:
         The row holds the state, outputs and inputs (``COL_*``); :meth:`Predictions.from_rows`
         turns rows into named ROS-convention arrays.
         """
+        if self._level_pending and self._gs[GS_SPAN] >= self.conditioning.level_window_s:
+            self._level(self._rot.T @ self._gs[GS_FX:GS_FZ + 1])
         self._one_stamp[0] = stamp_ns
         self._one_acc[0] = linear_acceleration
         self._one_gyro[0] = angular_velocity
         if orientation_xyzw is not None and self.conditioning.use_orientation:
-            self._one_theta[0] = orientation_roll_rad(np.asarray(orientation_xyzw, dtype=np.float64), self.conditioning)[0]
+            self._one_theta[0] = orientation_roll_rad(np.asarray(orientation_xyzw, dtype=np.float64), self.conditioning,
+                                                      self.vehicle_from_sensor)[0]
         else:
             self._one_theta[0] = np.nan
         self._run(self._one_stamp, self._one_acc, self._one_gyro, self._one_theta, self._one_status, self._one_out)
@@ -327,6 +419,13 @@ class Pipeline:
         n = stamps.shape[0]
         acc = np.ascontiguousarray(linear_acceleration, dtype=np.float64).reshape(n, 3)
         gyro = np.ascontiguousarray(angular_velocity, dtype=np.float64).reshape(n, 3)
+        if self._level_pending:
+            if self._gs[GS_SPAN] >= self.conditioning.level_window_s:
+                self._level(self._rot.T @ self._gs[GS_FX:GS_FZ + 1])
+            else:
+                valid = stamps[stamps >= 0]
+                if valid.size and (valid.max() - valid.min()) * 1e-9 >= self.conditioning.level_window_s:
+                    self._level(gravity.record_up(stamps, acc, saturation_m_s2=self.conditioning.accel_saturation_m_s2))
         theta = self._theta(orientation_xyzw, n)
         status = np.zeros(n, dtype=np.int8)
         rows = np.zeros((n, N_COLS))
@@ -347,8 +446,8 @@ class Pipeline:
         a, b, c = self._tab
         process(
             stamps, acc, gyro, theta, self._rot, self._cfg, self._p, self.integrator.dt_s, a, b, c,
-            self._istate, self._cs, self._x, self._w, status, rows,
+            self._istate, self._cs, self._x, self._w, status, rows, self._gs, GRAVITY_TAU_S,
         )
 
 
-__all__ = ["BACKJUMP_RESET", "DUPLICATE", "GAP_RESET", "OUT_OF_ORDER", "Counters", "Pipeline", "Predictions"]
+__all__ = ["BACKJUMP_RESET", "BAD_STAMP", "DUPLICATE", "GAP_RESET", "OUT_OF_ORDER", "Counters", "Pipeline", "Predictions"]

@@ -541,6 +541,9 @@ class RollNode(Node):
         self.lag_drops = 0
         self.middleware_lost = 0
         self.missed_by_stamp = 0
+        self._prev_lost = (0, 0)  # middleware, unreported estimate: at the last diagnostics tick
+        self._gravity_warned = False
+        self._level_logged = ""
         self._period = _Period()
         self._prev_counts = dict(self.pipeline.counters.by_status)
         self._last_stamp_ns = 0  # last answered sample
@@ -768,8 +771,14 @@ class RollNode(Node):
         period.callbacks += 1
         self.received += 1
         stamp_ns = sample.stamp_ns
-        # Lag: arrival minus stamp, above the best offset of the last seconds (see module doc).
         mono = time.monotonic_ns()
+        if stamp_ns < 0:
+            # A corrupt stamp (before the epoch): the pipeline counts it as bad_stamp; it must not
+            # re-arm the lag baseline or break the run of stamps the loss estimate follows.
+            self._last_cb_mono_ns = mono
+            self.pipeline.push(stamp_ns, sample.linear_acceleration, sample.angular_velocity, None)
+            return
+        # Lag: arrival minus stamp, above the best offset of the last seconds (see module doc).
         offset = mono - stamp_ns
         gap = stamp_ns - self._last_rx_stamp_ns
         if mono - self._last_cb_mono_ns > _REARM_NS or gap < -_REARM_NS:
@@ -897,7 +906,8 @@ class RollNode(Node):
 
         Span over nominal interval, plus one, is what the sensor sent; what came is the run's
         length. Over a run, stamp jitter cancels (a late sample's long interval is followed by a
-        short one), unlike a count of single long intervals.
+        short one), unlike a count of single long intervals. An estimate: it cannot see samples
+        lost before the first or after the last of a run, nor within a gap of a second or more.
         """
         if self._run_n >= 2 and self._nominal_ns:
             expected = round((self._last_rx_stamp_ns - self._run_first_ns) / self._nominal_ns) + 1
@@ -925,9 +935,25 @@ class RollNode(Node):
             ring = self._interval_ring[: self._n_intervals]
             self._nominal_ns = float(np.median(ring[ring > 0])) if np.any(ring > 0) else 0.0
         self._n_intervals = 0
-        self._close_run()
-        if self._run_n:  # the run goes on from its last sample
-            self._run_first_ns, self._run_n = self._last_rx_stamp_ns, 1
+        if self._nominal_ns:  # else the run goes on whole until the interval is known
+            running = self._run_n > 0
+            self._close_run()
+            if running:  # the run goes on from its last sample: a hole across the tick is counted
+                self._run_first_ns, self._run_n = self._last_rx_stamp_ns, 1
+        # Losses outside the node: what the middleware reported (exact, where it can see them)
+        # and what the stamps say is missing beyond it (an estimate); see docs/topics.md.
+        unreported = max(0, self.missed_by_stamp - self.middleware_lost)
+        lost_mw = self.middleware_lost - self._prev_lost[0]
+        lost_est = unreported - self._prev_lost[1]
+        self._prev_lost = (self.middleware_lost, unreported)
+        gravity_check = self.pipeline.gravity_check()
+        if self.pipeline.level_note and self.pipeline.level_note != self._level_logged:
+            self._level_logged = self.pipeline.level_note
+            self.get_logger().info(f"conditioning.level {self.settings.conditioning.level}: {self._level_logged}")
+        gravity_warning = gravity_check.message if gravity_check is not None and not gravity_check.ok else ""
+        if gravity_warning and not self._gravity_warned:  # logged once per episode, WARN every tick
+            self.get_logger().warning(gravity_warning)
+        self._gravity_warned = bool(gravity_warning)
 
         counters = self.pipeline.counters
         counts = dict(counters.by_status)
@@ -953,6 +979,13 @@ class RollNode(Node):
         if idle_s > timeout_s:
             level = max(level, DiagnosticStatus.WARN)
             notes.append("no input on floor/imu yet" if math.isinf(idle_s) else f"no input for {idle_s:.1f} s")
+        if lost_mw > 0 or lost_est > 0:
+            level = max(level, DiagnosticStatus.WARN)
+            notes.append(f"lost {max(0, lost_mw)} messages reported by the middleware and about {max(0, lost_est)} "
+                         "more estimated from the stamps")
+        if gravity_warning:
+            level = max(level, DiagnosticStatus.WARN)
+            notes.append(gravity_warning)
         if rejected_now:
             level = max(level, DiagnosticStatus.WARN)
             notes.append("rejected " + ", ".join(f"{v} {k}" for k, v in rejected_now.items()))
@@ -987,7 +1020,15 @@ class RollNode(Node):
         kv["failed"] = str(self.failed)
         kv[topics.DIAG_DROPPED_PREFIX + "lag"] = str(self.lag_drops)
         kv[topics.DIAG_DROPPED_PREFIX + "middleware"] = str(self.middleware_lost)
-        kv[topics.DIAG_DROPPED_PREFIX + "missed_by_stamp"] = str(self.missed_by_stamp)
+        kv[topics.DIAG_DROPPED_PREFIX + "unreported_estimate"] = str(unreported)
+        kv["estimate.missing_by_stamp"] = str(self.missed_by_stamp)
+        if gravity_check is None:
+            kv["gravity.angle_from_up_deg"] = "estimating"
+        else:
+            kv["gravity.angle_from_up_deg"] = f"{gravity_check.angle_from_up_deg:.2f}"
+            kv["gravity.sensor_axis"] = gravity_check.sensor_axis
+            kv["gravity.ok"] = "true" if gravity_check.ok else "false"
+        kv["gravity.level"] = self.pipeline.level_note or self.settings.conditioning.level
         for k, v in counters.resets.items():
             kv[topics.DIAG_RESETS_PREFIX + k] = str(v)
         kv.update({
@@ -1008,11 +1049,16 @@ class RollNode(Node):
         return status
 
     def final_report(self) -> str:
+        """The closing log line; closes the run of stamps still open, so its holes are counted."""
+        if self._nominal_ns:
+            self._close_run()
         c = self.pipeline.counters
         counts = {**c.rejected, "undecodable": self.undecodable}
         rejected = ", ".join(f"{k} {v}" for k, v in counts.items() if v) or "none"
+        unreported = max(0, self.missed_by_stamp - self.middleware_lost)
         return (f"npts_roll roll_node stopped: received {self.received}, answered {c.answered}, rejected {rejected}, "
-                f"dropped for lag {self.lag_drops}, lost in the middleware {self.middleware_lost}")
+                f"dropped for lag {self.lag_drops}, lost in the middleware {self.middleware_lost}, "
+                f"about {unreported} more lost unreported (estimated from the stamps)")
 
 
 def _time_msg(stamp_ns: int) -> TimeMsg:

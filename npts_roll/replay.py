@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -31,6 +32,7 @@ from .bags import BagSource, find_imu_topic, open_bag, read_imu, write_bag
 from .cdr import ImuBatch, encode_accel_stamped_batch, encode_joint_state_batch
 from .conditioning import ACCEPTED, ConditioningConfig
 from .errors import BagError
+from .gravity import check_record
 from .identify import body_spectra
 from .integrate import IntegratorConfig
 from .iso2631 import ExposureMeter
@@ -125,6 +127,10 @@ def _offline(
     pipe = Pipeline(params, integrator=integrator, conditioning=conditioning)
     imu = floor.imu
     status, pred = pipe.push_batch(imu.stamp_ns, imu.linear_acceleration, imu.angular_velocity, imu.orientation)
+    # Gravity and axis check (docs/model.md): said once on stderr, kept in summary.json.
+    gravity_check = check_record(imu.stamp_ns, imu.linear_acceleration, imu.angular_velocity, pipe.conditioning)
+    if gravity_check is not None and not gravity_check.ok:
+        print(f"npts-roll replay: warning: {gravity_check.message}", file=sys.stderr)
     t_model = time.perf_counter()
     if len(pred) < 2:
         raise BagError(f"{bag}: only {len(pred)} usable samples on {name}; nothing to analyse")
@@ -164,6 +170,9 @@ def _offline(
         "iso2631": exposure,
         "welch": {"nperseg": config.nperseg, "noverlap": config.noverlap, "nfft": config.nfft, "window": "hamming (symmetric)"},
         "model": params.to_dict() if params else RollParams().to_dict(),
+        "gravity_check": None if gravity_check is None else {
+            **gravity_check.as_dict(), "level": pipe.conditioning.level, "level_note": pipe.level_note,
+            "levelled_rpy_rad": pipe.level_rpy_rad},
     }
     # Nothing is lost: every message read was answered, rejected by the pipeline, or not decodable.
     accounted = int(counters["answered"]) + sum(pipe.counters.rejected.values()) + floor.n_rejected  # type: ignore[call-overload]

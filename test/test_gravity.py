@@ -1,0 +1,228 @@
+"""The gravity and axis check, its suggested mounting, and levelling; expectations worked by hand.
+
+Sign of each suggestion, from ``v_vehicle = Rz(yaw) Ry(pitch) Rx(roll) v_flu_sensor`` (REP-103):
+Rx(+90 deg) takes +y to +z, Rx(-90 deg) takes -y to +z, Ry(-90 deg) takes +x to +z (Ry(p) x =
+(cos p, 0, -sin p)), Ry(+90 deg) takes -x to +z, Rx(180 deg) takes -z to +z. An FRD sensor is
+first turned half a turn about x (y and z change sign), then mounted.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from npts_roll import gravity
+from npts_roll.bags import open_bag, read_imu, write_bag
+from npts_roll.cdr import ImuBatch, encode_imu_batch
+from npts_roll.conditioning import ConditioningConfig
+from npts_roll.errors import ParameterError
+from npts_roll.frames import rotation_rpy
+from npts_roll.pipeline import COL_W, Pipeline
+
+REPO = Path(__file__).resolve().parents[1]
+HUSKY = REPO / "test" / "data" / "real" / "test1.bag"
+JACKAL = REPO / "test" / "data" / "real" / "test2.bag"
+G = 9.81
+H = 1.5708  # pi / 2 as the suggestion rounds it
+T0_NS = 1_700_000_000_000_000_000
+
+# sensor frame, axis reading +g at rest, expected sensor_axis, pose words, roll, pitch.
+AXIS_CASES = [
+    ("flu", (0, G, 0), "+y", "on its side", H, 0.0),
+    ("flu", (0, -G, 0), "-y", "on its side", -H, 0.0),
+    ("flu", (G, 0, 0), "+x", "on its end (x up)", 0.0, -H),
+    ("flu", (-G, 0, 0), "-x", "on its end (x down)", 0.0, H),
+    ("flu", (0, 0, -G), "-z", "upside down", 3.1416, 0.0),
+    # FRD: +y reads +g means its y points up, so its FLU twin's y points down.
+    ("frd", (0, G, 0), "+y", "on its side", -H, 0.0),
+    ("frd", (0, -G, 0), "-y", "on its side", H, 0.0),
+    ("frd", (G, 0, 0), "+x", "on its end (x up)", 0.0, -H),
+    ("frd", (-G, 0, 0), "-x", "on its end (x down)", 0.0, H),
+    ("frd", (0, 0, G), "+z", "upside down", 3.1416, 0.0),
+]
+
+
+@pytest.mark.parametrize(("frame", "reading", "axis", "pose", "roll", "pitch"), AXIS_CASES)
+def test_each_wrong_axis_names_itself_and_the_mounting_that_fixes_it(
+    frame: str, reading: tuple[float, float, float], axis: str, pose: str, roll: float, pitch: float
+) -> None:
+    cfg = ConditioningConfig(sensor_frame=frame)
+    check = gravity.check(np.array(reading, dtype=float), cfg)
+    assert not check.ok and check.angle_from_up_deg == pytest.approx(90.0 if pose != "upside down" else 180.0)
+    assert check.sensor_axis == axis
+    assert f"gravity is on {axis} of the sensor" in check.message and f"mounted {pose}" in check.message
+    assert check.suggestion == {"mount_roll_rad": roll, "mount_pitch_rad": pitch, "mount_yaw_rad": 0.0}
+    assert f"conditioning.mount_roll_rad: {roll:g}" in check.message
+    assert "yaw is unknown" in check.message and not check.yaw_known
+    # The suggestion, applied, puts the reading on vehicle up (within the 4-decimal rounding).
+    fixed = gravity.check(np.array(reading, dtype=float), ConditioningConfig(sensor_frame=frame, **check.suggestion))
+    assert fixed.ok and fixed.angle_from_up_deg < 0.01 and "ok" in fixed.message
+
+
+@pytest.mark.parametrize(("frame", "reading"), [("flu", (0, 0, G)), ("frd", (0, 0, -G))])
+def test_an_upright_sensor_is_ok_and_suggests_nothing(frame: str, reading: tuple[float, float, float]) -> None:
+    check = gravity.check(np.array(reading, dtype=float), ConditioningConfig(sensor_frame=frame))
+    assert check.ok and check.angle_from_up_deg == 0.0 and check.suggestion is None
+    assert check.up_vehicle == (0.0, 0.0, 1.0)
+
+
+def test_the_threshold_is_about_ten_degrees() -> None:
+    for deg, ok in ((9.5, True), (10.5, False)):
+        a = math.radians(deg)
+        check = gravity.check(np.array([0.0, G * math.sin(a), G * math.cos(a)]), ConditioningConfig())
+        assert check.ok is ok and check.angle_from_up_deg == pytest.approx(deg)
+
+
+def test_rpy_from_matrix_inverts_the_mounting_rotation_including_the_gimbal_case() -> None:
+    for rpy in ((0.3, -0.2, 1.1), (H, 0.0, -H), (0.4, math.pi / 2, 0.0), (-0.7, -math.pi / 2, 0.0)):
+        r = rotation_rpy(*rpy)
+        assert_allclose(rotation_rpy(*gravity.rpy_from_matrix(r)), r, atol=1e-9)
+
+
+def husky() -> ImuBatch:
+    with open_bag(HUSKY) as src:
+        return read_imu(src, "/imu/data").imu
+
+
+def test_the_husky_warns_with_defaults_and_its_suggested_mounting_gives_the_vertical() -> None:
+    """PROVENANCE.md: gravity on +y, the sensor's -z forward. So up = +y, forward = -z, and
+    left = up x forward = -x; the mounting that maps them onto FLU z, x, y is Rz(-90) Rx(+90):
+    Rx(+90) takes y to z and -z to y, Rz(-90) takes y to x."""
+    imu = husky()
+    check = gravity.check_record(imu.stamp_ns, imu.linear_acceleration, imu.angular_velocity, ConditioningConfig())
+    assert check is not None and not check.ok and check.sensor_axis == "+y"
+    assert check.angle_from_up_deg > 80.0
+    assert check.suggestion == {"mount_roll_rad": H, "mount_pitch_rad": 0.0, "mount_yaw_rad": -H}
+    assert check.yaw_known and "forward is -z of the sensor" in check.message
+    mounted = ConditioningConfig(**check.suggestion)
+    again = gravity.check_record(imu.stamp_ns, imu.linear_acceleration, imu.angular_velocity, mounted)
+    assert again is not None and again.ok and again.angle_from_up_deg < 3.0
+    # The heave the model gets is the sensor's +y specific force, less its mean (up is +y);
+    # with the defaults it would be the sensor's z, which points forward.
+    pipe = Pipeline(conditioning=mounted)
+    _, pred = pipe.push_batch(imu.stamp_ns, imu.linear_acceleration, imu.angular_velocity)
+    ay = imu.linear_acceleration[:, 1]
+    settled = slice(300, None)
+    assert np.corrcoef(pred.floor_vertical_m_s2[settled], ay[settled])[0, 1] > 0.95
+    _, wrong = Pipeline().push_batch(imu.stamp_ns, imu.linear_acceleration, imu.angular_velocity)
+    assert abs(np.corrcoef(wrong.floor_vertical_m_s2[settled], ay[settled])[0, 1]) < 0.5
+    # Live: the running estimate says the same once it has seen a few seconds.
+    live = Pipeline()
+    for i in range(400):  # 13 s at 30 Hz
+        live.push(int(imu.stamp_ns[i]), imu.linear_acceleration[i], imu.angular_velocity[i])
+    live_check = live.gravity_check()
+    assert live_check is not None and not live_check.ok and live_check.sensor_axis == "+y"
+    assert "conditioning.mount_roll_rad: 1.5708" in live_check.message and "yaw is unknown" in live_check.message
+
+
+def test_the_jackal_is_upright_and_levelling_removes_its_small_tilt() -> None:
+    with open_bag(JACKAL) as src:
+        imu = read_imu(src, "/imu/data").imu
+    check = gravity.check_record(imu.stamp_ns, imu.linear_acceleration, imu.angular_velocity, ConditioningConfig())
+    assert check is not None and check.ok and check.sensor_axis == "+z" and check.angle_from_up_deg < 3.0
+    pipe = Pipeline(conditioning=ConditioningConfig(level="auto"))
+    pipe.push_batch(imu.stamp_ns, imu.linear_acceleration, imu.angular_velocity)
+    assert pipe.level_rpy_rad is not None and "levelled" in pipe.level_note
+    after = gravity.check(gravity.record_up(imu.stamp_ns, imu.linear_acceleration), pipe.conditioning,  # type: ignore[arg-type]
+                          vehicle_from_sensor_axes=pipe.vehicle_from_sensor)
+    assert after.angle_from_up_deg < 1e-6
+
+
+def tilted_heave(roll_deg: float, pitch_deg: float, seconds: float = 30.0, fs_hz: float = 200.0
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A floor heaving at 3 Hz, 1 m/s^2, seen by a FLU sensor tilted by roll then pitch.
+
+    Mounted so that v_vehicle = Ry(p) Rx(r) v_sensor, the sensor reads R^T (0, 0, g + h), and
+    R^T e_z = Rx(-r) Ry(-p) e_z = Rx(-r) (-sin p, 0, cos p) = (-sin p, sin r cos p, cos r cos p).
+    """
+    r, p = math.radians(roll_deg), math.radians(pitch_deg)
+    t = np.arange(0.0, seconds, 1 / fs_hz)
+    h = np.sin(2 * np.pi * 3.0 * t)
+    axis = np.array([-math.sin(p), math.sin(r) * math.cos(p), math.cos(r) * math.cos(p)])
+    return T0_NS + np.round(t * 1e9).astype(np.int64), np.outer(G + h, axis), h
+
+
+def test_levelling_offline_removes_a_small_tilt_and_its_cross_talk() -> None:
+    stamps, acc, h = tilted_heave(4.0, -3.0)
+    gyro = np.zeros_like(acc)
+    _, plain = Pipeline().push_batch(stamps, acc, gyro)
+    pipe = Pipeline(conditioning=ConditioningConfig(level="auto"))
+    _, level = pipe.push_batch(stamps, acc, gyro)
+    assert pipe.level_rpy_rad is not None
+    assert_allclose(np.degrees(pipe.level_rpy_rad), (4.0, -3.0), atol=1e-6)
+    settled = slice(2000, None)
+    sway_plain = np.std(plain.raw[settled, COL_W][:, 1])
+    sway_level = np.std(level.raw[settled, COL_W][:, 1])
+    # Unlevelled, sin(4 deg) = 7 % of the heave leaks into sway (std of a unit sine: 0.707).
+    assert sway_plain == pytest.approx(0.707 * math.sin(math.radians(4.0)) * math.cos(math.radians(3.0)), rel=0.02)
+    assert sway_level < 1e-3
+    assert np.corrcoef(-level.raw[settled, COL_W][:, 0], h[settled])[0, 1] > 0.999  # SAE heave: -up
+
+
+def test_levelling_live_uses_the_first_window_then_restarts_the_model() -> None:
+    stamps, acc, _ = tilted_heave(-5.0, 2.0, seconds=8.0)
+    cfg = ConditioningConfig(level="auto", level_window_s=3.0)
+    pipe = Pipeline(conditioning=cfg)
+    rows = []
+    for i in range(stamps.size):
+        pipe.push(int(stamps[i]), acc[i], (0.0, 0.0, 0.0))
+        if pipe.level_rpy_rad is not None and not rows:
+            rows.append(i)
+    assert rows and 3.0 <= (stamps[rows[0]] - stamps[0]) * 1e-9 < 3.1  # at the end of the window
+    # The running mean of the window, not of one heave cycle: within a small fraction of a degree.
+    assert_allclose(np.degrees(pipe.level_rpy_rad), (-5.0, 2.0), atol=0.05)  # type: ignore[arg-type]
+
+
+def test_levelling_refuses_a_tilt_that_is_a_wrong_mounting() -> None:
+    stamps, acc, _ = tilted_heave(30.0, 0.0, seconds=12.0)
+    pipe = Pipeline(conditioning=ConditioningConfig(level="auto"))
+    _, pred = pipe.push_batch(stamps, acc, np.zeros_like(acc))
+    assert pipe.level_rpy_rad is None and "not levelled: the tilt of 30.0 deg" in pipe.level_note
+    assert len(pred) == stamps.size
+
+
+def test_level_options_are_validated() -> None:
+    with pytest.raises(ParameterError, match="level must be one of none, auto"):
+        ConditioningConfig(level="yes")
+    with pytest.raises(ParameterError, match="level_window_s"):
+        ConditioningConfig(level_window_s=0.0)
+    assert ConditioningConfig().level == "none"  # the documented default (docs/model.md)
+
+
+def test_offline_replay_warns_once_on_stderr_and_writes_the_check(tmp_path: Path) -> None:
+    """A 500 Hz record of an IMU on its side (+y up): the replay completes, says it once on
+    stderr, and summary.json carries the measured directions and the suggestion."""
+    n = 6000
+    t = np.arange(n) / 500.0
+    rng = np.random.default_rng(5)
+    acc = np.column_stack([0.2 * rng.standard_normal(n), G + np.sin(2 * np.pi * 5 * t), 0.2 * rng.standard_normal(n)])
+    stamps = T0_NS + np.round(t * 1e9).astype(np.int64)
+    batch = ImuBatch(stamp_ns=stamps, orientation=np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)),
+                     orientation_cov=np.tile([-1.0] + [0.0] * 8, (n, 1)), angular_velocity=np.zeros((n, 3)),
+                     angular_velocity_cov=np.zeros((n, 9)), linear_acceleration=acc,
+                     linear_acceleration_cov=np.zeros((n, 9)), frame_id="imu")
+    with write_bag(tmp_path / "side", storage="mcap") as sink:
+        sink.add_topic("/floor/imu", "sensor_msgs/msg/Imu")
+        sink.write_raw_batch("/floor/imu", stamps, encode_imu_batch(batch))
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "npts_roll.cli", "replay", str(tmp_path / "side"), "--offline",
+                           "--out", str(out), "--no-plot", "--no-predictions"],
+                          capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr
+    warnings = [line for line in proc.stderr.splitlines() if "gravity is on" in line]
+    assert len(warnings) == 1 and "gravity is on +y of the sensor" in warnings[0]
+    assert "conditioning.mount_roll_rad: 1.5708" in warnings[0] and "yaw is unknown" in warnings[0]
+    summary = json.loads((out / "summary.json").read_text())
+    gc = summary["gravity_check"]
+    assert gc["ok"] is False and gc["sensor_axis"] == "+y" and gc["angle_from_up_deg"] > 85.0
+    assert_allclose(gc["up_sensor"], [0.0, 1.0, 0.0], atol=0.01)
+    assert_allclose(gc["up_vehicle"], [0.0, 1.0, 0.0], atol=0.01)  # default mounting: the same axes
+    assert gc["suggestion"] == {"mount_roll_rad": 1.5708, "mount_pitch_rad": 0.0, "mount_yaw_rad": 0.0}
+    assert gc["level"] == "none" and gc["levelled_rpy_rad"] is None

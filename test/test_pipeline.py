@@ -174,3 +174,29 @@ def test_invalid_conditioning_options_are_refused() -> None:
         ConditioningConfig(highpass_hz=5.0)
     with pytest.raises(ParameterError, match="sensor_timeout_s"):
         ConditioningConfig(sensor_timeout_s=0.0)
+
+
+def test_a_stamp_before_the_epoch_is_rejected_as_bad_stamp_and_the_stream_goes_on() -> None:
+    """One flipped sign bit in header.stamp.sec among 5000 samples: that sample is counted as
+    bad_stamp, the rest are answered as if it had never come, and no output is stamped < 0."""
+    stamps, acc, gyro = stream(5000)
+    sec = stamps // 1_000_000_000
+    flipped = stamps.copy()
+    flipped[2500] = (sec[2500] - 2**31) * 1_000_000_000 + stamps[2500] % 1_000_000_000  # int32 sign bit
+    assert flipped[2500] < 0
+    pipe = Pipeline(P)
+    _status, pred = pipe.push_batch(flipped, acc, gyro)
+    assert pipe.counters.rejected["bad_stamp"] == 1 and pipe.counters.answered == 4999
+    assert pipe.counters.by_status["gap_reset"] == 0 and pipe.counters.by_status["backjump_reset"] == 0
+    assert len(pred) == 4999 and int(pred.stamp_ns.min()) >= 0
+    keep = np.arange(5000) != 2500
+    _, clean = Pipeline(P).push_batch(stamps[keep], acc[keep], gyro[keep])
+    assert_allclose(pred.raw, clean.raw, rtol=0, atol=0)  # as if it had never come
+    # The same one sample at a time (the node's path).
+    single = Pipeline(P)
+    codes = [single.push(int(flipped[i]), acc[i], gyro[i])[0] for i in range(2490, 2510)]
+    assert codes.count(8) == 1 and single.counters.rejected["bad_stamp"] == 1
+
+
+def test_the_rejection_causes_are_named_in_the_counters() -> None:
+    assert set(Pipeline(P).counters.rejected) == {"nonfinite", "saturated", "duplicate", "out_of_order", "bad_stamp"}

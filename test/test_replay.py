@@ -68,7 +68,7 @@ def test_bad_samples_in_a_bag_are_counted_not_lost(tmp_path: Path) -> None:
         sink.add_topic("/floor/imu", "sensor_msgs/msg/Imu")
         sink.write_raw_batch("/floor/imu", stamps, encode_imu_batch(bad))
     summary = offline(tmp_path / "bad", tmp_path / "out", plot=False)
-    assert summary["rejected"] == {"nonfinite": 1, "saturated": 1, "duplicate": 1, "out_of_order": 0}
+    assert summary["rejected"] == {"nonfinite": 1, "saturated": 1, "duplicate": 1, "out_of_order": 0, "bad_stamp": 0}
     assert summary["answered"] == len(imu) - 3
 
 
@@ -114,3 +114,27 @@ def test_demo_command_line_prints_summary_and_report_path(tmp_path: Path) -> Non
     head = out.stdout[: out.stdout.rindex("}") + 1]
     assert json.loads(head)["answered"] > 0
     assert "report:" in out.stdout
+
+
+def test_a_negative_stamp_in_a_bag_is_counted_and_the_replay_completes(tmp_path: Path) -> None:
+    """5000 messages, one with the sign bit of header.stamp.sec flipped: through the CLI, the run
+    completes, counts it as bad_stamp and writes a readable predictions bag of the others."""
+    src = tmp_path / "src"
+    make_bag(src, BagSpec(duration_s=10.0, imu_rate_hz=500.0, measured=False), RollParams(), command="test")
+    with open_bag(src) as s:
+        imu = read_imu(s, "/floor/imu").imu
+    assert len(imu) == 5000
+    stamps = imu.stamp_ns.copy()
+    stamps[1234] -= 2**31 * 1_000_000_000  # sec - 2^31: the int32 sign bit flipped
+    from dataclasses import replace
+
+    with write_bag(tmp_path / "bad", storage="mcap") as sink:
+        sink.add_topic("/floor/imu", "sensor_msgs/msg/Imu")
+        sink.write_raw_batch("/floor/imu", imu.stamp_ns, encode_imu_batch(replace(imu, stamp_ns=stamps)))
+    out = tmp_path / "out"
+    proc = cli("replay", str(tmp_path / "bad"), "--offline", "--out", str(out), "--no-plot")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["rejected"]["bad_stamp"] == 1 and summary["answered"] == 4999 and summary["unaccounted"] == 0
+    with open_bag(out / "predictions.mcap") as pred:
+        assert pred.topic_message_counts() == {"/npts/accel": 4999, "/patient/accel": 4999, "/npts/state": 4999}

@@ -343,7 +343,8 @@ def test_every_accepted_sample_is_answered_once_with_the_offline_numbers(client:
     assert d[topics.DIAG_ANSWERED] == str(N1 - len(NAN_AT))
     assert d[topics.DIAG_REJECTED_PREFIX + "nonfinite"] == str(len(NAN_AT))
     assert d[topics.DIAG_DROPPED_PREFIX + "lag"] == "0"
-    assert d[topics.DIAG_DROPPED_PREFIX + "missed_by_stamp"] == "0"  # rejected is not missing
+    assert d["estimate.missing_by_stamp"] == "0"  # rejected is not missing
+    assert d[topics.DIAG_DROPPED_PREFIX + "unreported_estimate"] == "0"
     assert d[topics.DIAG_KEEPS_UP] in ("true", "false")  # timing: not asserted on a shared machine
     # Per diagnostics period: the period that took the samples reports their processing time.
     assert max(float(kv.value) for st in client.out.diagnostics for kv in st.values if kv.key == "processing_mean_us") > 0.0
@@ -710,3 +711,183 @@ def test_sigint_exits_cleanly_with_a_final_report(roll_node: NodeProcess, client
     assert f"npts_roll roll_node stopped: received {received}, answered {answered}, rejected nonfinite 3, undecodable 3," \
         in roll_node.output
     assert "Traceback" not in roll_node.output
+
+
+# --- stamps, signs, gravity and counts under overload ----------------------------------------------
+
+
+def _imu_raws(stamps: np.ndarray, acc: np.ndarray) -> list[bytes]:
+    """Serialized Imu messages (rclpy's own serializer) with these stamps and specific forces."""
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import Imu
+
+    msg = Imu()
+    msg.orientation_covariance[0] = -1.0
+    raws = []
+    for i in range(stamps.size):
+        s = int(stamps[i])
+        msg.header.stamp.sec, msg.header.stamp.nanosec = s // 1_000_000_000, s % 1_000_000_000
+        msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z = (float(v) for v in acc[i])
+        raws.append(serialize_message(msg))
+    return raws
+
+
+def test_a_negative_stamp_over_dds_is_counted_and_a_heave_sine_keeps_its_sign(harness: Harness) -> None:
+    """Over DDS into a RollNode in this process: a level FLU IMU heaving at 1 Hz, 1 m/s^2 (up
+    positive), 2000 samples of which one has the sign bit of its stamp seconds flipped. That one
+    is counted as bad_stamp and not answered; npts/accel.linear.z follows the floor's upward
+    acceleration in phase (the 1 Hz heave lies far below the 4-9 Hz modes)."""
+    from geometry_msgs.msg import AccelStamped
+    from rclpy.parameter import Parameter
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Imu
+
+    from npts_roll.node import RollNode
+
+    node = RollNode(context=harness.context, namespace="/t_sign",
+                    parameter_overrides=[Parameter("imu_qos_reliability", value="reliable"),
+                                         Parameter("imu_qos_depth", value=4000)])
+    qos = QoSProfile(depth=4000, reliability=ReliabilityPolicy.RELIABLE)
+    pub = harness.node.create_publisher(Imu, "/t_sign/floor/imu", qos)
+    got: dict[int, float] = {}
+    sub = harness.node.create_subscription(AccelStamped, "/t_sign/npts/accel",
+                                           lambda m: got.__setitem__(stamp_ns(m), m.accel.linear.z), qos)
+    try:
+        harness.spin_until(lambda: pub.get_subscription_count() >= 1 and sub.get_publisher_count() >= 1,
+                           START_TIMEOUT_S, "discovery of the in-process node")
+        harness.spin_until(_after(0.5), 1.0, "settling")  # the node sees our subscriber (matched event)
+        n, fs_hz = 2000, 200.0
+        t = np.arange(n) / fs_hz
+        up = np.sin(2 * np.pi * 1.0 * t)
+        stamps = T0_NS + np.round(t * 1e9).astype(np.int64)
+        sent = stamps.copy()
+        sent[1000] -= 2**31 * 1_000_000_000  # the int32 sign bit of sec
+        acc = np.column_stack([np.zeros(n), np.zeros(n), 9.81 + up])
+        for i, raw in enumerate(_imu_raws(sent, acc)):
+            pub.publish(raw)
+            if i % 100 == 99:
+                harness.executor.spin_once(timeout_sec=0.0)
+        harness.spin_until(lambda: len(got) >= n - 1, 30.0, "the answers")
+        harness.spin_until(_after(0.3), 1.0, "stragglers")
+        assert len(got) == n - 1 and min(got) >= 0 and int(stamps[1000]) not in got
+        with node._locked():
+            status = node._diag_status()
+        kv = {k.key: k.value for k in status.values}
+        assert kv["rejected.bad_stamp"] == "1" and kv[topics.DIAG_ANSWERED] == str(n - 1)
+        assert "rejected 1 bad_stamp" in status.message
+        keep = (t > 5.0) & (np.arange(n) != 1000)
+        z = np.array([got[int(s)] for s in stamps[keep]])
+        assert np.corrcoef(z, up[keep])[0, 1] > 0.99
+        assert 0.95 < float(z @ up[keep] / (up[keep] @ up[keep])) < 1.15
+    finally:
+        node.destroy_node()
+        harness.node.destroy_publisher(pub)
+        harness.node.destroy_subscription(sub)
+
+
+def _diag_client(harness: Harness, namespace: str) -> tuple[Any, list[Any]]:
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    name = topics.diagnostic_name(f"{namespace.strip('/')}/{topics.NODE_NAME}")
+    seen: list[Any] = []
+    sub = harness.node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS,
+                                           lambda m: seen.extend(s for s in m.status if s.name == name), 10)
+    return sub, seen
+
+
+def test_a_sideways_imu_is_a_diagnostics_warning_naming_the_fix(harness: Harness) -> None:
+    """Live, through a roll_node process: an IMU on its side (+y reads +g) with the default
+    mounting. After the running estimate has a few seconds, /diagnostics is WARN and names the
+    axis and the setting, and the node logs it once."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Imu
+
+    ns = "/t_side"
+    proc = NodeProcess(node_command(ns, "imu_qos_reliability:=reliable", "imu_qos_depth:=2000"))
+    sub, seen = _diag_client(harness, ns)
+    pub = harness.node.create_publisher(Imu, f"{ns}/{topics.IMU}", QoSProfile(depth=2000,
+                                                                              reliability=ReliabilityPolicy.RELIABLE))
+    try:
+        proc.wait_for("npts_roll roll_node ready")
+        harness.spin_until(lambda: pub.get_subscription_count() >= 1, START_TIMEOUT_S, "the node's subscription")
+        harness.spin_until(_after(0.3), 1.0, "settling")
+        n = 800  # 8 s at 100 Hz: past the 5 s the live check waits for
+        stamps = T0_NS + np.arange(n, dtype=np.int64) * 10_000_000
+        acc = np.tile([0.1, 9.81, -0.2], (n, 1))
+        for i, raw in enumerate(_imu_raws(stamps, acc)):
+            pub.publish(raw)
+            if i % 100 == 99:
+                harness.executor.spin_once(timeout_sec=0.0)
+
+        def warned() -> bool:
+            return any(s.level == b"\x01" and "gravity is on +y of the sensor" in s.message for s in seen)
+
+        harness.spin_until(warned, 15.0, "the gravity warning in /diagnostics")
+        status = next(s for s in seen if "gravity is on +y" in s.message)
+        assert "it looks mounted on its side; try conditioning.mount_roll_rad: 1.5708" in status.message
+        kv = {k.key: k.value for k in status.values}
+        assert kv["gravity.ok"] == "false" and kv["gravity.sensor_axis"] == "+y"
+        assert float(kv["gravity.angle_from_up_deg"]) > 85.0
+        proc.wait_for("gravity is on +y of the sensor", 10.0)
+    finally:
+        assert proc.stop() == 0, proc.output
+        harness.node.destroy_publisher(pub)
+        harness.node.destroy_subscription(sub)
+    assert sum("WARN" in line and "gravity is on +y" in line for line in proc.lines) == 1, proc.output
+
+
+@pytest.mark.parametrize("reliability", ["best_effort", "reliable"])
+def test_counts_under_a_flood_add_up_to_what_was_sent(harness: Harness, reliability: str) -> None:
+    """A flood far beyond what the node can take (20 000 messages, stamped 20 us apart, sent as
+    fast as rclpy publishes), between a slow lead-in and a slow tail that arrive whole. Every
+    message sent is either received or in exactly one loss counter: the middleware's own
+    report, or the stamps' estimate of the rest; the estimates are labelled as such."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Imu
+
+    ns = f"/t_flood_{reliability}"
+    proc = NodeProcess(node_command(ns, f"imu_qos_reliability:={reliability}"))
+    sub, seen = _diag_client(harness, ns)
+    policy = ReliabilityPolicy.RELIABLE if reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
+    pub = harness.node.create_publisher(Imu, f"{ns}/{topics.IMU}", QoSProfile(depth=1000, reliability=policy))
+    lead, flood, tail = 50, 20_000, 50
+    total = lead + flood + tail
+    stamps = T0_NS + np.arange(total, dtype=np.int64) * 20_000
+    raws = _imu_raws(stamps, np.tile([0.0, 0.0, 9.81], (total, 1)))
+    try:
+        proc.wait_for("npts_roll roll_node ready")
+        harness.spin_until(lambda: pub.get_subscription_count() >= 1, START_TIMEOUT_S, "the node's subscription")
+        harness.spin_until(_after(0.5), 1.0, "settling")
+        for raw in raws[:lead]:
+            pub.publish(raw)
+            time.sleep(0.002)
+        for raw in raws[lead:lead + flood]:
+            pub.publish(raw)
+        harness.spin_until(_after(1.0), 2.0, "the node to drain its queue")
+        for raw in raws[lead + flood:]:
+            pub.publish(raw)
+            time.sleep(0.002)
+        start = len(seen)
+
+        def settled() -> bool:  # two ticks after the tail with nothing new
+            later = [{k.key: k.value for k in s.values} for s in seen[start:]]
+            return len(later) >= 3 and later[-1]["received"] == later[-2]["received"]
+
+        harness.spin_until(settled, 15.0, "the counters to settle")
+        status = seen[-1]
+        d = {k.key: k.value for k in status.values}
+    finally:
+        assert proc.stop() == 0, proc.output
+        harness.node.destroy_publisher(pub)
+        harness.node.destroy_subscription(sub)
+    received = int(d[topics.DIAG_RECEIVED])
+    middleware = int(d[topics.DIAG_DROPPED_PREFIX + "middleware"])
+    unreported = int(d[topics.DIAG_DROPPED_PREFIX + "unreported_estimate"])
+    missing = int(d["estimate.missing_by_stamp"])
+    assert received < total  # the flood did overload the node: there is something to count
+    assert received + middleware + unreported == total, d
+    assert missing == total - received and middleware <= missing
+    assert int(d[topics.DIAG_ANSWERED]) + int(d[topics.DIAG_DROPPED_PREFIX + "lag"]) == received
+    # The period that lost them said so, and called the stamps' part an estimate.
+    assert any(s.level >= b"\x01" and "estimated from the stamps" in s.message for s in seen), [s.message for s in seen]
+    assert f"lost in the middleware {middleware}, about {unreported} more lost unreported (estimated" in proc.output

@@ -37,6 +37,8 @@ roll_node:
     conditioning.sensor_frame: flu        # axes the IMU reports in: flu (REP-103) | frd (z down)
     conditioning.highpass_hz: 0.05        # corner of the bias/drift removal [Hz], 0.001..1
     conditioning.use_orientation: false   # take the floor roll from Imu.orientation when provided
+    conditioning.level: none              # none | auto: remove a small (<= 10 deg) mounting tilt measured from gravity
+    conditioning.level_window_s: 10.0     # live levelling: seconds averaged before the tilt is removed [s], 1..600
     conditioning.sensor_timeout_s: 0.1    # a gap (or backward jump) longer than this restarts the model [s]
     conditioning.accel_saturation_m_s2: 156.9  # |specific force| at or above: sample rejected [m/s^2]
     conditioning.gyro_saturation_rad_s: 34.9   # |angular rate| at or above: sample rejected [rad/s]

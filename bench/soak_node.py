@@ -53,7 +53,7 @@ def main() -> int:
         start = time.monotonic()
         cpu_prev, t_prev = cpu_seconds(pid), start
         print(f"{'t_s':>7} {'rss_mb':>7} {'cpu_%':>6} {'answers':>9} {'expected':>9} {'received':>9} "
-              f"{'lag_drop':>8} {'mw_lost':>7} {'missed':>7} {'p99_lag_ms':>10} {'proc_us':>8} {'keeps_up':>8}", flush=True)
+              f"{'lag_drop':>8} {'mw_lost':>7} {'est_unr':>7} {'p99_lag_ms':>10} {'proc_us':>8} {'keeps_up':>8}", flush=True)
         next_row = start + args.every
         while pub.proc.poll() is None:
             listener.spin_once(0.01)
@@ -71,7 +71,7 @@ def main() -> int:
                 cpu_prev, t_prev = cpu, now
                 print(f"{row[0]:>7.0f} {row[1]:>7.1f} {row[2]:>6.1f} {row[3]:>9} {row[4]:>9} {d.get('received', '-'):>9} "
                       f"{d.get('dropped.lag', '-'):>8} {d.get('dropped.middleware', '-'):>7} "
-                      f"{d.get('dropped.missed_by_stamp', '-'):>7} {p99:>10.2f} {d.get('processing_mean_us', '-'):>8} "
+                      f"{d.get('dropped.unreported_estimate', '-'):>7} {p99:>10.2f} {d.get('processing_mean_us', '-'):>8} "
                       f"{d.get('keeps_up', '-'):>8}", flush=True)
         listener.spin_for(1.5)
         sent = int(pub.wait_for("SENT").split()[1])
@@ -84,7 +84,7 @@ def main() -> int:
     print()
     print(f"sent {sent}, answered {answers}, lost end to end {sent - answers} ({100.0 * (sent - answers) / max(sent, 1):.3f} %)")
     print(f"node counters: received {d.get('received')}, dropped lag {d.get('dropped.lag')}, middleware "
-          f"{d.get('dropped.middleware')}, missed by stamp {d.get('dropped.missed_by_stamp')}")
+          f"{d.get('dropped.middleware')}, about {d.get('dropped.unreported_estimate')} more unreported (estimate)")
     if len(rows) >= 2:
         warm = rows[min(1, len(rows) - 1)]
         print(f"RSS {rows[0][1]:.1f} MB at {rows[0][0]:.0f} s, {warm[1]:.1f} MB at {warm[0]:.0f} s, {rss_end:.1f} MB at "

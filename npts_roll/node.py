@@ -27,6 +27,13 @@ before any work (counted as ``dropped.lag``). Lag is measured against the smalle
 arrival-minus-stamp offset of the last seconds, so a sensor or bag clock that is not the host's
 clock does not count as lag; an idle input (a paused replay) or a stamp jump re-arms it. A
 message that is not a decodable Imu is counted as ``rejected.undecodable`` with its reason.
+A stamp before the epoch goes straight to the pipeline, which counts it as ``bad_stamp``; it
+takes no part in the lag or the loss bookkeeping.
+
+Losses before the node are counted once each (``docs/topics.md``): ``dropped.middleware`` is
+what the middleware reports, ``dropped.unreported_estimate`` what the stamps say is missing
+beyond it (an estimate, labelled so). The live gravity check of the pipeline is a WARN in
+``/diagnostics`` and one log line when it starts to hold.
 
 Parameters
 ----------

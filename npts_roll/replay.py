@@ -151,7 +151,7 @@ def _offline(
     _write_psd_csv(out / "psd.csv", spectra, measured)
     counters = pipe.counters.as_dict()
     read_rejections = floor.rejected_by_reason()
-    duration_s = (imu.stamp_ns.max() - imu.stamp_ns.min()) * 1e-9 if len(imu) else 0.0
+    duration_s = (pred.stamp_ns.max() - pred.stamp_ns.min()) * 1e-9  # answered only: a bad stamp is no time
     summary: dict[str, object] = {
         "bag": str(bag),
         "topic": name,

@@ -136,5 +136,6 @@ def test_a_negative_stamp_in_a_bag_is_counted_and_the_replay_completes(tmp_path:
     assert proc.returncode == 0, proc.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["rejected"]["bad_stamp"] == 1 and summary["answered"] == 4999 and summary["unaccounted"] == 0
+    assert 9.9 < summary["record_duration_s"] < 10.0  # the bad stamp is no time: 4999 intervals of 2 ms
     with open_bag(out / "predictions.mcap") as pred:
         assert pred.topic_message_counts() == {"/npts/accel": 4999, "/patient/accel": 4999, "/npts/state": 4999}

@@ -368,8 +368,9 @@ class Pipeline:
         # v_vehicle = L R_mount S v_sensor, L applied in FLU: in SAE it is F L F.
         self._rot = np.ascontiguousarray(FLU_TO_SAE @ gravity.level_matrix(up) @ FLU_TO_SAE @ self._rot)
         self.level_rpy_rad = (roll, pitch)
-        self.level_note = (f"levelled: removed a tilt of {tilt_deg:.2f} deg (roll {math.degrees(roll):+.2f} deg, "
-                           f"pitch {math.degrees(pitch):+.2f} deg)")
+        roll_deg, pitch_deg = (round(math.degrees(a), 2) + 0.0 for a in (roll, pitch))  # + 0.0: no "-0.00"
+        self.level_note = (f"levelled: removed a tilt of {tilt_deg:.2f} deg (roll {roll_deg:+.2f} deg, "
+                           f"pitch {pitch_deg:+.2f} deg)")
         self._gs[:] = 0.0  # the check now measures what is left
         self._istate[IS_STARTED] = 0  # the model restarts from equilibrium on the levelled inputs
 

@@ -6,6 +6,7 @@ samples: they share one compiled kernel, so the tolerance is 1e-12, rounding onl
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import struct
@@ -425,6 +426,7 @@ def test_invalid_parameters_are_refused_with_the_validators_reason(harness: Harn
         ([Parameter("integrator_scheme", value="rk45")], "scheme must be one of"),
         ([Parameter("model.r_m", value=0.7)], "h_m (0.6 m) must be greater than r_m (0.7 m)"),
         ([Parameter("conditioning.sensor_timeout_s", value=0.0)], "sensor_timeout_s must be within (0, 10] s"),
+        ([Parameter("conditioning.level", value="yes")], "level must be one of none, auto"),
         ([Parameter("npts_frame_id", value="")], "npts_frame_id must be a non-empty frame id"),
         ([Parameter("psd.nperseg", value=64)], "read-only"),
         ([Parameter("imu_qos_reliability", value="reliable")], "read-only"),
@@ -891,3 +893,36 @@ def test_counts_under_a_flood_add_up_to_what_was_sent(harness: Harness, reliabil
     # The period that lost them said so, and called the stamps' part an estimate.
     assert any(s.level >= b"\x01" and "estimated from the stamps" in s.message for s in seen), [s.message for s in seen]
     assert f"lost in the middleware {middleware}, about {unreported} more lost unreported (estimated" in proc.output
+
+
+def test_conditioning_level_auto_levels_the_live_input_after_its_window(harness: Harness) -> None:
+    """In this process, callbacks called directly: conditioning.level is a node parameter; with
+    auto and a 2 s window, a floor IMU tilted 3 deg in roll is levelled once the window is full,
+    and /diagnostics says what was removed."""
+    from rclpy.parameter import Parameter
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import Imu
+
+    from npts_roll.node import RollNode
+
+    node = RollNode(context=harness.context, namespace="/t_level",
+                    parameter_overrides=[Parameter("conditioning.level", value="auto"),
+                                         Parameter("conditioning.level_window_s", value=2.0),
+                                         Parameter("max_lag_s", value=0.0)])
+    try:
+        assert node.settings.conditioning.level == "auto"
+        tilt = math.radians(3.0)
+        msg = Imu()
+        # Mounted v_vehicle = Rx(3 deg) v_sensor: at rest it reads Rx(-3 deg) (0, 0, g).
+        msg.linear_acceleration.y, msg.linear_acceleration.z = 9.81 * math.sin(tilt), 9.81 * math.cos(tilt)
+        for i in range(300):  # 3 s at 100 Hz
+            s = T0_NS + i * 10_000_000
+            msg.header.stamp.sec, msg.header.stamp.nanosec = s // 1_000_000_000, s % 1_000_000_000
+            node._on_raw(serialize_message(msg))
+        assert node.pipeline.level_rpy_rad is not None
+        assert node.pipeline.level_rpy_rad[0] == pytest.approx(tilt, abs=1e-9)
+        with node._locked():
+            kv = {k.key: k.value for k in node._diag_status().values}
+        assert kv["gravity.level"] == "levelled: removed a tilt of 3.00 deg (roll +3.00 deg, pitch +0.00 deg)"
+    finally:
+        node.destroy_node()

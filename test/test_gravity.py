@@ -226,3 +226,19 @@ def test_offline_replay_warns_once_on_stderr_and_writes_the_check(tmp_path: Path
     assert_allclose(gc["up_vehicle"], [0.0, 1.0, 0.0], atol=0.01)  # default mounting: the same axes
     assert gc["suggestion"] == {"mount_roll_rad": 1.5708, "mount_pitch_rad": 0.0, "mount_yaw_rad": 0.0}
     assert gc["level"] == "none" and gc["levelled_rpy_rad"] is None
+
+
+def test_the_husky_replay_says_it_once_on_stderr(tmp_path: Path) -> None:
+    """The real bag through the CLI with the defaults: the warning is said once, whatever comes
+    after it (a 30 Hz record may still be refused for ISO 2631-1 elsewhere in the replay)."""
+    proc = subprocess.run([sys.executable, "-m", "npts_roll.cli", "replay", str(HUSKY), "--offline",
+                           "--out", str(tmp_path / "out"), "--no-plot", "--no-predictions"],
+                          capture_output=True, text=True, timeout=300, cwd=REPO)
+    lines = [line for line in proc.stderr.splitlines() if "gravity is on" in line]
+    assert len(lines) == 1, proc.stderr
+    assert "gravity is on +y of the sensor" in lines[0] and "mounted on its side" in lines[0]
+    assert "conditioning.mount_roll_rad: 1.5708" in lines[0] and "conditioning.mount_yaw_rad: -1.5708" in lines[0]
+    assert "Traceback" not in proc.stderr
+    if proc.returncode == 0:
+        gc = json.loads((tmp_path / "out" / "summary.json").read_text())["gravity_check"]
+        assert gc["suggestion"] == {"mount_roll_rad": H, "mount_pitch_rad": 0.0, "mount_yaw_rad": -H}

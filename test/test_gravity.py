@@ -108,6 +108,8 @@ def test_the_husky_warns_with_defaults_and_its_suggested_mounting_gives_the_vert
     # with the defaults it would be the sensor's z, which points forward.
     pipe = Pipeline(conditioning=mounted)
     _, pred = pipe.push_batch(imu.stamp_ns, imu.linear_acceleration, imu.angular_velocity)
+    # 30 Hz (33.3 ms) stays inside the 0.1 s sensor timeout: the model never restarts on this record.
+    assert pipe.counters.resets == {"gap": 0, "backjump": 0, "diverged": 0} and len(pred) == len(imu)
     ay = imu.linear_acceleration[:, 1]
     settled = slice(300, None)
     assert np.corrcoef(pred.floor_vertical_m_s2[settled], ay[settled])[0, 1] > 0.95
@@ -128,8 +130,9 @@ def test_the_jackal_is_upright_and_levelling_removes_its_small_tilt() -> None:
     check = gravity.check_record(imu.stamp_ns, imu.linear_acceleration, imu.angular_velocity, ConditioningConfig())
     assert check is not None and check.ok and check.sensor_axis == "+z" and check.angle_from_up_deg < 3.0
     pipe = Pipeline(conditioning=ConditioningConfig(level="auto"))
-    pipe.push_batch(imu.stamp_ns, imu.linear_acceleration, imu.angular_velocity)
+    _, pred = pipe.push_batch(imu.stamp_ns, imu.linear_acceleration, imu.angular_velocity)
     assert pipe.level_rpy_rad is not None and "levelled" in pipe.level_note
+    assert pipe.counters.resets == {"gap": 0, "backjump": 0, "diverged": 0} and len(pred) == len(imu)  # 50 Hz
     after = gravity.check(gravity.record_up(imu.stamp_ns, imu.linear_acceleration), pipe.conditioning,  # type: ignore[arg-type]
                           vehicle_from_sensor_axes=pipe.vehicle_from_sensor)
     assert after.angle_from_up_deg < 1e-6

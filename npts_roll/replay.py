@@ -45,6 +45,7 @@ from .cdr import ImuBatch, encode_accel_stamped_batch, encode_joint_state_batch
 from .conditioning import ACCEPTED, ConditioningConfig
 from .csvio import CsvOptions, add_csv_arguments, csv_options, is_csv
 from .errors import BagError, InputDataError, ParameterError
+from .gravity import check_record
 from .identify import body_spectra
 from .integrate import IntegratorConfig
 from .iso2631 import FULL_BAND_FS_HZ, ISO_BAND_HZ, MIN_FS_HZ, ExposureMeter, band_limit_hz
@@ -161,11 +162,15 @@ def _offline(
         bodies = {t: resample_imu(b, resample_hz)[0] for t, b in bodies.items()}
     progress.stage(f"read {floor.n_read} messages; running the model on {len(imu)} samples")
     status, pred = pipe.push_batch(imu.stamp_ns, imu.linear_acceleration, imu.angular_velocity, imu.orientation)
+    # Gravity and axis check (docs/model.md): said once on stderr, kept in summary.json.
+    gravity_check = check_record(imu.stamp_ns, imu.linear_acceleration, imu.angular_velocity, pipe.conditioning)
+    warnings: list[str] = []
+    if gravity_check is not None and not gravity_check.ok:
+        warnings.append(gravity_check.message)
     t_model = time.perf_counter()
     if len(pred) < 2:
         raise BagError(f"{bag}: only {len(pred)} usable samples on {name}; nothing to analyse")
     progress.stage(f"analysing {len(pred)} predictions")
-    warnings: list[str] = []
     rate = estimate_rate_hz(pred.stamp_ns)
     # The node's rule: imu_rate_hz when set, else the rate of the stamps.
     fs_hz = settings.imu_rate_hz or rate.rate_hz
@@ -215,7 +220,7 @@ def _offline(
     _write_psd_csv(out / "psd.csv", shown, measured)
     counters = pipe.counters.as_dict()
     read_rejections = floor.rejected_by_reason()
-    duration_s = (imu.stamp_ns.max() - imu.stamp_ns.min()) * 1e-9 if len(imu) else 0.0
+    duration_s = (pred.stamp_ns.max() - pred.stamp_ns.min()) * 1e-9  # answered only: a bad stamp is no time
     summary: dict[str, object] = {
         "bag": str(bag),
         "topic": name,
@@ -247,6 +252,9 @@ def _offline(
         "model": settings.params.to_dict(),
         # Every parameter of the run under the node's names: a params file as it stands.
         "settings": flat_values(settings),
+        "gravity_check": None if gravity_check is None else {
+            **gravity_check.as_dict(), "level": pipe.conditioning.level, "level_note": pipe.level_note,
+            "levelled_rpy_rad": pipe.level_rpy_rad},
     }
     null_unmeasured(summary, channels)
     # Nothing is lost: every message read was decoded or counted as not decodable, and every sample

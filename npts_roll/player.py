@@ -294,12 +294,14 @@ def run_live(args: argparse.Namespace) -> int:
     executor.add_node(node)
     sink = None
     recorded = 0
+    recorded_names: list[str] = []
     if args.record:
         sink = write_bag(args.record, storage="mcap", custom_data={"npts_roll.recorded_from": str(args.bag)})
         ns = args.namespace.rstrip("/")
         for rel, ty in RECORD_TOPICS.items():
             name = rel if rel.startswith("/") else f"{ns}/{rel}" if ns else f"/{rel}"
             sink.add_topic(name, ty)
+            recorded_names.append(name)
 
             def on_raw(raw: bytes, name: str = name) -> None:
                 nonlocal recorded
@@ -308,9 +310,21 @@ def run_live(args: argparse.Namespace) -> int:
 
             node.create_subscription(message_class(ty), name, on_raw, QoSProfile(depth=10000,
                                      reliability=ReliabilityPolicy.RELIABLE), raw=True)
+    def waiting() -> bool:
+        # Our subscribers, and, with --record, the node's publishers of what is recorded: a node
+        # that publishes an output only while it has a subscriber must see the recorder first.
+        return any(p.get_subscription_count() == 0 for p in pubs.values()) or any(
+            node.count_publishers(name) == 0 for name in recorded_names)
+
     deadline = time.monotonic() + args.wait_subscribers
-    while time.monotonic() < deadline and any(p.get_subscription_count() == 0 for p in pubs.values()):
+    while time.monotonic() < deadline and waiting():
         executor.spin_once(timeout_sec=0.05)
+    if recorded_names:
+        # Seeing the node's publishers does not mean it has seen our subscriptions yet (discovery
+        # runs both ways at its own pace): give it a moment, or its first answers go unrecorded.
+        settle = time.monotonic() + 0.5
+        while time.monotonic() < settle:
+            executor.spin_once(timeout_sec=0.05)
     if args.delay > 0:
         time.sleep(args.delay)
     total, first_ns, last_ns, estimated = _window(source, args, plan)

@@ -24,3 +24,8 @@ class BagError(NptsRollError):
 
 class FitError(NptsRollError):
     """Parameter identification cannot proceed or cannot identify what was asked."""
+
+
+class OutputError(NptsRollError):
+    """An output that cannot be written: the path is a file, its parent is not a directory, the
+    filesystem is read-only or full, permission is denied."""

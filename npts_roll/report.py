@@ -9,7 +9,11 @@ a forked process, so that importing matplotlib and loading its fonts (about a se
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import multiprocessing as mp
+import os
+import signal
+import sys
 import traceback
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -47,16 +51,22 @@ def plot_report(
             curves.append((predicted[key], dict(color="C0", lw=1.4, label="model, fitted" if before else "model")))
         if measured and key in measured:
             curves.append((measured[key], dict(color="C3", lw=1.0, alpha=0.8, label="measured")))
+        drawn = 0
         for spectrum, style in curves:
             # Only what is shown (cheaper to draw); no DC bin, which mean removal empties.
-            keep = (spectrum.freq_hz > 0.0) & (spectrum.freq_hz <= fmax_hz * 1.05)
-            ax.semilogy(spectrum.freq_hz[keep], spectrum.psd[keep], **style)
+            # Nor zeros, which a log axis cannot show (matplotlib warns "no positive values").
+            keep = (spectrum.freq_hz > 0.0) & (spectrum.freq_hz <= fmax_hz * 1.05) & (spectrum.psd > 0.0)
+            if keep.any():
+                ax.semilogy(spectrum.freq_hz[keep], spectrum.psd[keep], **style)
+                drawn += 1
         ax.set_title(label, loc="left", fontsize=10)
         ax.set_ylabel(ylabel)
         ax.set_xlim(0.0, fmax_hz)
         ax.grid(True, which="major", alpha=0.3)
-        if curves:
+        if drawn:
             ax.legend(fontsize=8, loc="upper right")
+        elif curves:
+            ax.text(0.5, 0.5, "PSD zero everywhere", transform=ax.transAxes, ha="center", va="center")
     axes[-1].set_xlabel("frequency [Hz]")
     if title:
         fig.suptitle(title, fontsize=11)
@@ -66,7 +76,38 @@ def plot_report(
     return out
 
 
-def _worker(conn: Connection) -> None:
+#: prctl(2) option: the signal the kernel sends this process when its parent dies (linux/prctl.h).
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Tie the forked worker's life to its parent's, and let go of the caller's terminal and pipes.
+
+    On Linux the kernel sends SIGKILL to the worker as soon as its parent dies, however the parent
+    dies (prctl(2), PR_SET_PDEATHSIG), so even a SIGKILL of the command leaves no orphan. Elsewhere
+    the worker notices the parent's end of the pipe closing (EOFError on ``recv``). Its standard
+    streams go to /dev/null: a worker must not hold the caller's stdout and stderr open, or a
+    script's ``communicate()`` waits for it.
+    """
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    if os.getppid() != parent_pid:  # the parent died before the line above took effect
+        os._exit(0)
+    null = os.open(os.devnull, os.O_RDWR)
+    for fd in (0, 1, 2):
+        os.dup2(null, fd)
+    os.close(null)
+
+
+def _worker(conn: Connection, parent_pid: int) -> None:
+    # The parent owns the interrupt: the worker ignores Ctrl-C sent to the whole process group and
+    # dies on SIGTERM by default, instead of running the parent's Python handlers it inherited.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+    _die_with_parent(parent_pid)
     try:
         import matplotlib
 
@@ -78,20 +119,28 @@ def _worker(conn: Connection) -> None:
         warm.add_subplot().semilogy([1, 2], [1, 10])
         FigureCanvasAgg(warm).draw()
         request = conn.recv()
-        if request is None:
-            return
-        args, kwargs = request
+    except EOFError:  # the parent went away or cancelled: nothing to draw
+        return
+    if request is None:
+        return
+    args, kwargs = request
+    try:
         plot_report(*args, **kwargs)
-        conn.send(None)
-    except Exception:  # report the failure to the parent rather than die silently
-        conn.send(traceback.format_exc())
-    finally:
-        conn.close()
+        reply: tuple[str, ...] | None = None
+    except OSError as exc:  # the parent turns it into a one-line output error naming the path
+        reply = ("oserror", str(exc.errno or 0), exc.strerror or str(exc), str(exc.filename or ""))
+    except Exception as exc:  # report the failure to the parent rather than die silently
+        reply = ("error", f"{type(exc).__name__}: {exc}", traceback.format_exc())
+    with contextlib.suppress(OSError):
+        conn.send(reply)
+    conn.close()
 
 
 class ReportWorker:
     """A forked process that draws one report: ``start()`` early, ``submit()``, then ``wait()``.
 
+    ``close()`` ends the process on every path (``offline`` calls it in a ``finally``): the worker
+    never outlives the command, not even a SIGKILL of it on Linux (see :func:`_die_with_parent`).
     Falls back to drawing in-process where fork is unavailable.
     """
 
@@ -100,12 +149,23 @@ class ReportWorker:
         self._conn: Connection | None = None
         self._inline: tuple[tuple[Any, ...], dict[str, Any]] | None = None
 
+    @property
+    def pid(self) -> int | None:
+        """The worker's process id while it runs (None when drawing in-process or closed)."""
+        return None if self._proc is None else int(self._proc.pid)
+
     def start(self) -> ReportWorker:
         if "fork" in mp.get_all_start_methods():
             ctx = mp.get_context("fork")
             parent, child = ctx.Pipe()
-            self._proc = ctx.Process(target=_worker, args=(child,), daemon=True)
-            self._proc.start()
+            self._proc = ctx.Process(target=_worker, args=(child, os.getpid()), daemon=True)
+            # No signal may reach the child before it has replaced the handlers it inherits; one
+            # that arrives meanwhile waits, blocked, and is handled by the parent right after.
+            masked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+            try:
+                self._proc.start()
+            finally:
+                signal.pthread_sigmask(signal.SIG_SETMASK, masked)
             child.close()
             self._conn = parent
         return self
@@ -117,7 +177,11 @@ class ReportWorker:
         self._conn.send((args, kwargs))
 
     def wait(self, timeout_s: float = 120.0) -> None:
-        """Block until the figure is written; raise RuntimeError if drawing it failed."""
+        """Block until the figure is written.
+
+        Raises OSError (errno, reason and file as the worker saw them) when the file could not
+        be written, RuntimeError when drawing failed otherwise or the worker died.
+        """
         if self._conn is None:
             if self._inline is not None:
                 plot_report(*self._inline[0], **self._inline[1])
@@ -125,19 +189,38 @@ class ReportWorker:
         try:
             if not self._conn.poll(timeout_s):
                 raise RuntimeError(f"the report was not drawn within {timeout_s} s")
-            error = self._conn.recv()
+            reply = self._conn.recv()
         except EOFError:
-            error = "the report process ended without drawing"
+            reply = ("error", "the report process ended without drawing", "")
         finally:
-            self._conn.close()
-            self._proc.join(timeout=5)
-        if error:
-            raise RuntimeError(f"drawing the report failed: {error}")
+            self.close()
+        if reply is None:
+            return
+        if reply[0] == "oserror":
+            raise OSError(int(reply[1]), reply[2], reply[3] or None)
+        raise RuntimeError(f"drawing the report failed: {reply[1]}")
+
+    def close(self, *, grace_s: float = 2.0) -> None:
+        """End the worker: ask it to stop, then terminate and, failing that, kill it; always join.
+
+        Idempotent; safe on any exit path, including while the worker is still warming up.
+        """
+        if self._proc is None:
+            return
+        proc, conn = self._proc, self._conn
+        self._proc = self._conn = None
+        if conn is not None:
+            with contextlib.suppress(OSError, ValueError):
+                conn.send(None)
+            conn.close()
+        proc.join(timeout=grace_s)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(timeout=grace_s)
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
 
     def cancel(self) -> None:
-        if self._conn is not None:
-            with contextlib.suppress(OSError):
-                self._conn.send(None)
-            self._conn.close()
-            self._proc.join(timeout=5)
-            self._conn = None
+        """End the worker without drawing (same as :meth:`close`)."""
+        self.close(grace_s=0.5)

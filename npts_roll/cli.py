@@ -2,16 +2,69 @@
 
 Each verb lives in its own module and is imported only when called, so ``npts-roll modes`` does
 not pay for rclpy. Errors a user can cause are printed as one line on stderr with a non-zero exit.
+
+Interrupts: SIGINT and SIGTERM, from the first line of :func:`main` on (so also while the verb's
+module and numpy are still importing), end the command with one line on stderr and exit status
+128 + the signal's number, 130 and 143, after the ``finally`` blocks have run: the offline replay
+removes what it wrote and ends its report process. The verbs that run rclpy (``node``,
+``monitor``, live ``replay``) keep rclpy's own handling, which shuts them down cleanly.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 from collections.abc import Callable, Sequence
+from types import FrameType
 
 from .errors import NptsRollError
+
+#: Signals that came before :func:`main` installed its handlers (``python -m npts_roll.cli``).
+_EARLY_SIGNALS: list[int] = []
+
+
+def _remember(signum: int, frame: FrameType | None) -> None:
+    _EARLY_SIGNALS.append(signum)
+
+
+if __name__ == "__main__":  # pragma: no cover - run as a script, the interrupt goes to main()
+    signal.signal(signal.SIGINT, _remember)
+    signal.signal(signal.SIGTERM, _remember)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM as an exception, so that ``finally`` blocks run as they do for Ctrl-C.
+
+    A KeyboardInterrupt subclass: code that already stops cleanly on Ctrl-C stops the same way.
+    """
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_terminated(signum: int, frame: FrameType | None) -> None:
+    raise Terminated(signum)
+
+
+def _interrupt_signum(exc: KeyboardInterrupt) -> int:
+    return exc.signum if isinstance(exc, Terminated) else int(signal.SIGINT)
+
+
+def _interrupted(verb: str, exc: KeyboardInterrupt) -> int:
+    signum = _interrupt_signum(exc)
+    notes = "; ".join(getattr(exc, "__notes__", ()))
+    prog = f"npts-roll {verb}" if verb else "npts-roll"
+    print(f"{prog}: interrupted by {signal.Signals(signum).name}" + (f"; {notes}" if notes else ""),
+          file=sys.stderr)
+    return 128 + signum
+
+
+def _owns_signals(verb: str, args: argparse.Namespace) -> bool:
+    """Verbs that run rclpy, whose own SIGINT/SIGTERM handling shuts them down cleanly."""
+    return verb in ("node", "monitor") or (verb == "replay" and not getattr(args, "offline", False))
 
 #: verb -> (module, one-line help). Each module has ``add_arguments(parser)`` and ``run(args)``.
 VERBS: dict[str, tuple[str, str]] = {
@@ -52,12 +105,38 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    # Until the verb's module is imported, a signal is only remembered: raised inside the import
+    # machinery, a KeyboardInterrupt is printed as a traceback or even swallowed ("Exception
+    # ignored in ... _get_module_lock") and the command runs on.
+    previous_int = signal.signal(signal.SIGINT, _remember)
+    previous_term = signal.signal(signal.SIGTERM, _remember)
     args_list = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
-    if not args_list or args_list[0] not in VERBS:
-        parser.parse_args(args_list)  # prints usage / help and exits
+    verb = args_list[0] if args_list and args_list[0] in VERBS else ""
+    try:
+        return _main(verb, args_list)
+    except KeyboardInterrupt as exc:
+        return _interrupted(verb, exc)
+    finally:
+        _EARLY_SIGNALS.clear()
+        signal.signal(signal.SIGTERM, previous_term)
+        signal.signal(signal.SIGINT, previous_int)
+
+
+def _arm(verb: str, args: argparse.Namespace) -> None:
+    """After start-up: signals raise (KeyboardInterrupt, Terminated), or go to rclpy's handlers."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL if _owns_signals(verb, args) else _raise_terminated)
+    if _EARLY_SIGNALS:
+        signum = _EARLY_SIGNALS[0]
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        raise Terminated(signum)
+
+
+def _main(verb: str, args_list: list[str]) -> int:
+    if not verb:
+        build_parser().parse_args(args_list)  # prints usage / help and exits
         return 2
-    verb = args_list[0]
     try:
         add, run = _load(verb)
     except NptsRollError as exc:
@@ -66,14 +145,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     verb_parser = argparse.ArgumentParser(prog=f"npts-roll {verb}", description=VERBS[verb][1])
     add(verb_parser)
     args = verb_parser.parse_args(args_list[1:])
+    _arm(verb, args)
     try:
         return int(run(args) or 0)
     except NptsRollError as exc:
         print(f"npts-roll {verb}: error: {exc}", file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt:
-        return 130
+    except OSError as exc:
+        # The machine's refusal (disk full, read-only, permission), not a bug: one line, as above.
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"npts-roll {verb}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    code = main()
+    # The outcome is decided: an interrupt now would only print a traceback from the interpreter.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    sys.exit(code)

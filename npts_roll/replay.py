@@ -19,7 +19,11 @@ Nothing is lost: every message read is either answered or counted as rejected, b
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
+import shutil
+import signal
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -30,7 +34,7 @@ from . import topics
 from .bags import BagSource, find_imu_topic, open_bag, read_imu, write_bag
 from .cdr import ImuBatch, encode_accel_stamped_batch, encode_joint_state_batch
 from .conditioning import ACCEPTED, ConditioningConfig
-from .errors import BagError
+from .errors import BagError, NptsRollError, OutputError
 from .identify import body_spectra
 from .integrate import IntegratorConfig
 from .iso2631 import ExposureMeter
@@ -89,18 +93,132 @@ def offline(
     write_mcap: bool = True,
     plot: bool = True,
 ) -> dict[str, object]:
-    """Run a bag through the pipeline; write the outputs into ``out_dir``; return the summary."""
+    """Run a bag through the pipeline; write the outputs into ``out_dir``; return the summary.
+
+    All or nothing: the outputs are written into a staging directory inside ``out_dir``
+    (``.partial-<pid>``) and moved to their names only once every one of them is complete,
+    ``summary.json`` last. A run that fails or is interrupted (KeyboardInterrupt, or the CLI's
+    SIGTERM) removes what it wrote, and ``out_dir`` itself if the run created it, then re-raises:
+    no half-written bag, no report.png left to block a rerun. (The run is one batch, so an
+    interrupted run has no partial result worth keeping.) Only a SIGKILL can leave a staging
+    directory behind; the next run into the same directory removes it once its process is gone.
+
+    ``out_dir`` may be missing or an empty directory. An output that cannot be written (the path
+    or a parent is a file, the filesystem is read-only or full, permission denied) raises
+    :class:`~npts_roll.errors.OutputError`, one line naming the path and the cause.
+    """
     t0 = time.perf_counter()
     out = Path(out_dir)
-    if out.exists() and any(out.iterdir()):
-        raise BagError(f"output directory {out} is not empty; choose a new one or delete it")
-    worker = ReportWorker().start() if plot else None
+    created = _prepare_out_dir(out)
+    staging = out / f"{_STAGING_PREFIX}{os.getpid()}"
+    worker: ReportWorker | None = None
     try:
-        return _offline(bag, out, worker, t0, topic=topic, params=params, integrator=integrator,
-                        conditioning=conditioning, write_mcap=write_mcap)
+        try:
+            staging.mkdir()
+        except OSError as exc:
+            raise _output_error(exc, out, staging) from None
+        worker = ReportWorker().start() if plot else None
+        try:
+            summary = _offline(bag, staging, worker, t0, topic=topic, params=params, integrator=integrator,
+                               conditioning=conditioning, write_mcap=write_mcap)
+        except OSError as exc:
+            raise _output_error(exc, out, staging) from None
+        _commit(staging, out)
+        return summary
+    except BaseException as exc:
+        if worker is not None:
+            worker.cancel()  # first, so it writes nothing more into the staging directory
+        if (out / "summary.json").exists() and not staging.exists():  # came after a complete commit
+            exc.add_note(f"the outputs in {out} are complete")
+        else:
+            _discard(staging, created)
+            if not isinstance(exc, NptsRollError):
+                exc.add_note(f"nothing was written to {out}")
+        raise
     finally:
         if worker is not None:
-            worker.cancel()
+            worker.close()
+
+
+#: Name of the staging directory inside the output directory, followed by the writer's pid.
+_STAGING_PREFIX = ".partial-"
+#: Outputs in the order they are moved into place; summary.json last marks a complete run.
+_OUTPUTS = ("predictions.mcap", "psd.csv", "report.png", "summary.json")
+
+
+def _prepare_out_dir(out: Path) -> list[Path]:
+    """Check (and create) the output directory; return the directories created, outermost first."""
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"output directory {out} is a file; choose a directory path")
+    if out.is_dir():
+        _remove_stale_staging(out)
+        if any(out.iterdir()):
+            raise OutputError(f"output directory {out} is not empty; choose a new one or delete it")
+        return []
+    missing = [d for d in (out, *out.parents) if not d.exists()]
+    first_existing = next((d for d in out.parents if d.exists()), None)
+    if first_existing is not None and not first_existing.is_dir():
+        raise OutputError(f"cannot create output directory {out}: {first_existing} is a file, not a directory")
+    try:
+        out.mkdir(parents=True)
+    except OSError as exc:
+        raise OutputError(f"cannot create output directory {out}: {exc.strerror or exc}") from None
+    return missing[::-1]
+
+
+def _remove_stale_staging(out: Path) -> None:
+    """Remove staging directories left by a run that was killed (SIGKILL) and is gone."""
+    for entry in out.glob(f"{_STAGING_PREFIX}*"):
+        pid = entry.name[len(_STAGING_PREFIX):]
+        if pid.isdigit() and int(pid) != os.getpid() and not Path(f"/proc/{pid}").exists() and entry.is_dir():
+            shutil.rmtree(entry, ignore_errors=True)
+
+
+def _commit(staging: Path, out: Path) -> None:
+    """Move the finished outputs into place (same filesystem: each rename is atomic).
+
+    SIGINT and SIGTERM wait until every output is in place, so that the outputs of a run are
+    all there or none are; one that came meanwhile is handled right after, on a complete run.
+    """
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        for name in _OUTPUTS:
+            if (staging / name).exists():
+                os.rename(staging / name, out / name)
+        staging.rmdir()
+    except OSError as exc:
+        for name in _OUTPUTS:  # undo: a half-committed run is no run
+            with contextlib.suppress(OSError):
+                _remove(out / name)
+        raise _output_error(exc, out, staging) from None
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink()
+
+
+def _discard(staging: Path, created: list[Path]) -> None:
+    """Remove what a failed run wrote: the staging directory, then the directories it created."""
+    shutil.rmtree(staging, ignore_errors=True)
+    for directory in reversed(created):  # innermost first; only if still empty
+        with contextlib.suppress(OSError):
+            directory.rmdir()
+
+
+def _output_error(exc: OSError, out: Path, staging: Path) -> OutputError:
+    """One line naming the path (as the user named it, not the staging name) and the cause."""
+    cause = exc.strerror or str(exc)
+    if exc.filename:
+        name = Path(str(exc.filename))
+        with contextlib.suppress(ValueError):
+            name = out / name.relative_to(staging)
+        return OutputError(f"cannot write {name}: {cause}")
+    return OutputError(f"cannot write the outputs into {out}: {cause}")
 
 
 def _offline(
@@ -129,6 +247,8 @@ def _offline(
     if len(pred) < 2:
         raise BagError(f"{bag}: only {len(pred)} usable samples on {name}; nothing to analyse")
     steps = np.diff(pred.stamp_ns)
+    if not np.any(steps > 0):  # checked, not left to a median of nothing (a RuntimeWarning and a NaN rate)
+        raise BagError(f"{bag}: the stamps on {name} never increase; no sampling rate to analyse at")
     fs_hz = 1e9 / float(np.median(steps[steps > 0]))
     config = WelchConfig.matlab(fs_hz)
     if len(pred) < config.nperseg:

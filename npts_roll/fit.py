@@ -1,15 +1,29 @@
-"""``npts-roll fit BAG``: identify stiffness and damping from a road test's measured spectra."""
+"""``npts-roll fit BAG``: identify stiffness and damping from a road test's measured spectra.
+
+A fit that cannot be trusted says so. Measured IMUs that do not respond to the floor (pure noise)
+are refused before any fitting. A fit whose parameters end on a bound or are not resolved by the
+data (see :mod:`npts_roll.identify`) is printed with ``identifiable: false`` and the reasons,
+writes no ``--out`` parameter file (the node must not run on it), and exits 2 with one line on
+stderr; its ``--plot`` is still written, to show what went wrong.
+
+``--out`` and ``--plot`` are checked before the fit and written under a temporary name in the
+same directory, then renamed: a failure leaves neither a half-written file nor the old one
+replaced by half of a new one.
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
+from collections.abc import Callable
 from pathlib import Path
 
 from .bags import find_imu_topic, open_bag, read_imu
 from .conditioning import ConditioningConfig
-from .errors import FitError
-from .identify import ALIASES, DEFAULT_FREE, FitConfig, FitResult, SpectralFit
+from .errors import FitError, OutputError
+from .identify import ALIASES, DEFAULT_FREE, OK, FitConfig, FitResult, SpectralFit
 from .params import RollParams
 
 
@@ -47,7 +61,53 @@ def fit_bag(bag: str | Path, *, floor_topic: str | None, npts_topic: str | None,
     return fit.run()
 
 
+def check_output_path(path: str | Path, what: str) -> Path:
+    """Refuse, before any work, an output path that cannot be written (OutputError)."""
+    out = Path(path)
+    if out.is_dir():
+        raise OutputError(f"{what} {out} is a directory; give a file name")
+    parent = out.parent
+    for d in (parent, *parent.parents):
+        if d.exists():
+            if not d.is_dir():
+                raise OutputError(f"cannot write {what} {out}: {d} is a file, not a directory")
+            break
+    if not parent.exists():
+        raise OutputError(f"cannot write {what} {out}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise OutputError(f"cannot write {what} {out}: {parent} is not writable")
+    return out
+
+
+def write_outputs(writes: dict[Path, Callable[[Path], object]]) -> None:
+    """Write each file under a temporary name beside it, then rename them all; on failure none.
+
+    The rename is atomic within a directory (POSIX rename(2)), so a reader sees the old file or
+    the complete new one. An OSError becomes an OutputError naming the file and the cause.
+    """
+    staged: dict[Path, Path] = {}
+    try:
+        for path, write in writes.items():
+            tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
+            staged[path] = tmp
+            try:
+                write(tmp)
+            except OSError as exc:
+                raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
+        for path, tmp in staged.items():
+            try:
+                os.replace(tmp, path)
+            except OSError as exc:
+                raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
+    finally:
+        for tmp in staged.values():
+            with contextlib.suppress(OSError):
+                tmp.unlink(missing_ok=True)
+
+
 def run_fit(args: argparse.Namespace) -> int:
+    out_yaml = check_output_path(args.out, "parameter file") if args.out else None
+    out_plot = check_output_path(args.plot, "plot") if args.plot else None
     initial = RollParams.load_yaml(args.params) if args.params else RollParams()
     names = [n.strip() for n in args.free.split(",") if n.strip()]
     unknown = [n for n in names if n not in ALIASES]
@@ -56,27 +116,47 @@ def run_fit(args: argparse.Namespace) -> int:
     config = FitConfig(band_hz=(args.band[0], args.band[1]), free=tuple(ALIASES[n] for n in names))
     result = fit_bag(args.bag, floor_topic=args.floor_topic, npts_topic=args.npts_topic or None,
                      patient_topic=args.patient_topic or None, initial=initial, config=config)
-    if args.out:
-        result.fitted.save_yaml(args.out)
-    if args.plot:
+    writes: dict[Path, Callable[[Path], object]] = {}
+    if out_plot is not None:
         from .report import plot_report
 
-        plot_report(args.plot, result.predicted_after, result.measured, before=result.predicted_before,
-                    title=f"fit of {', '.join(names)} over {args.band[0]:g}-{args.band[1]:g} Hz")
+        title = f"fit of {', '.join(names)} over {args.band[0]:g}-{args.band[1]:g} Hz"
+        if not result.identifiable:
+            title += " (not identifiable)"
+        writes[out_plot] = lambda tmp: plot_report(tmp, result.predicted_after, result.measured,
+                                                   before=result.predicted_before, title=title)
+    if out_yaml is not None and result.identifiable:
+        writes[out_yaml] = result.fitted.save_yaml
+    write_outputs(writes)
     if args.json:
         print(json.dumps(result.as_json()))
-        return 0
+    else:
+        _print_result(result, out_yaml)
+    if not result.identifiable:
+        kept = f"; {out_yaml} not written" if out_yaml is not None else ""
+        raise FitError(f"the fit is not identifiable: {'; '.join(result.problems)}{kept}")
+    return 0
+
+
+def _print_result(result: FitResult, out_yaml: Path | None) -> None:
     short = {v: k for k, v in ALIASES.items()}
     print(f"fitted over {result.band_hz[0]:g}-{result.band_hz[1]:g} Hz on {', '.join(result.channels)} "
           f"({result.evaluations} model runs, {result.wall_s:.1f} s)")
     for name in result.free:
-        lo, hi = result.ci95[name]
-        print(f"  {short[name]:>3} = {getattr(result.fitted, name):12.5g}   95 % CI [{lo:.5g}, {hi:.5g}]   "
+        ci = result.ci95.get(name)
+        status = result.status.get(name, OK)
+        interval = f"95 % CI [{ci[0]:.5g}, {ci[1]:.5g}]" if ci is not None else f"95 % CI: none, {status.replace('_', ' ')}"
+        print(f"  {short[name]:>3} = {getattr(result.fitted, name):12.5g}   {interval}   "
               f"(start {getattr(result.initial, name):.5g})")
     print("  modes before: " + ", ".join(f"{f:.2f}" for f in result.modes_before_hz) + " Hz")
     print("  modes after:  " + ", ".join(f"{f:.2f}" for f in result.modes_after_hz) + " Hz")
     print(f"  log-spectral residual r.m.s.: {result.residual_before:.3f} -> {result.residual:.3f}")
+    print("  coherence with the floor: " + ", ".join(f"{c} {100 * v:.0f} %" for c, v in result.coherence.items())
+          + " of the band")
     print("  (confidence intervals are local, from the Jacobian at the optimum; systematic model error is not in them)")
-    if args.out:
-        print(f"parameters written to {args.out} (use with --ros-args --params-file)")
-    return 0
+    if result.identifiable:
+        print("  identifiable: yes")
+    else:
+        print("  identifiable: NO: " + "; ".join(result.problems))
+    if out_yaml is not None and result.identifiable:
+        print(f"parameters written to {out_yaml} (use with --ros-args --params-file)")

@@ -21,7 +21,16 @@ acceleration derived from a white gyro.
 Confidence intervals come from the Jacobian at the optimum: cov = s^2 (J^T J)^-1 with s^2 the
 residual variance, corrected for the correlation between overlapping Welch bins by the ratio of
 frequency bins to independent segments' resolution (a Hamming window spans ~1.8 bins). They are
-local, linearized intervals, and say so in the report.
+local, linearized intervals, and say so in the report. An interval is reported only where it
+means something: a parameter that ended on a bound of :data:`FITTABLE` is reported as at that
+bound, and one the data do not resolve (it lies along a near-singular direction of the Jacobian,
+or its 95 % interval spans more than a factor of 10 either way) as unresolved; either makes the
+result ``identifiable: false``, with the reasons in ``problems``.
+
+Before any of it, the fit checks that the measured IMUs respond to the floor at all: the
+magnitude-squared coherence between the floor's six channels and each measured channel
+(``scipy.signal.coherence``, the fit's Welch settings). Pure noise on every IMU has no response to
+identify, however well a spectrum can be matched to it: that fit is refused (:class:`FitError`).
 """
 
 from __future__ import annotations
@@ -59,6 +68,19 @@ DEFAULT_FREE = ("K_n_per_m", "C_ns_per_m", "k_n_per_m", "c_ns_per_m")
 ALIASES = {"K": "K_n_per_m", "C": "C_ns_per_m", "k": "k_n_per_m", "c": "c_ns_per_m", "Ix": "Ix_kg_m2",
            "d": "d_m", "r": "r_m", "h": "h_m"}
 CHANNELS = ("npts_vertical", "npts_roll", "patient_vertical")
+#: Per-bin false-alarm probability of the coherence test (for each floor channel).
+COHERENCE_ALPHA = 0.01
+#: Share of the band's bins a measured channel must have above the coherence threshold to count
+#: as responding to the floor. Under the null (no response) the share is about 6 % (six floor
+#: channels at 1 % each); the bundled synthetic bag gives 53-100 %, pure noise 0-2 %.
+MIN_COHERENT_FRACTION = 0.2
+#: A singular value of the Jacobian below this fraction of the largest is a direction the data
+#: do not resolve (the finite-difference Jacobian itself carries errors of ~1e-3 relative).
+RCOND = 1e-4
+#: A 95 % interval wider than this factor either way (in the parameter) is reported as unresolved.
+MAX_CI_FACTOR = 10.0
+#: Status of a fitted parameter's interval.
+OK, AT_LOWER_BOUND, AT_UPPER_BOUND, UNRESOLVED = "ok", "at_lower_bound", "at_upper_bound", "unresolved"
 
 
 class ImuSeries(Protocol):
@@ -99,7 +121,8 @@ class FitResult:
     initial: RollParams
     fitted: RollParams
     free: tuple[str, ...]
-    ci95: dict[str, tuple[float, float]]
+    #: 95 % interval per free parameter; None where ``status`` is not ``ok``.
+    ci95: dict[str, tuple[float, float] | None]
     modes_before_hz: tuple[float, float, float]
     modes_after_hz: tuple[float, float, float]
     residual_before: float
@@ -111,11 +134,27 @@ class FitResult:
     measured: dict[str, Spectrum] = field(repr=False)
     predicted_before: dict[str, Spectrum] = field(repr=False)
     predicted_after: dict[str, Spectrum] = field(repr=False)
+    #: Per free parameter: ``ok``, ``at_lower_bound``, ``at_upper_bound`` or ``unresolved``.
+    status: dict[str, str] = field(default_factory=dict)
+    #: Why the result cannot be trusted, one sentence each; empty when it can.
+    problems: tuple[str, ...] = ()
+    #: Per measured channel, the share of the band's bins coherent with the floor.
+    coherence: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def identifiable(self) -> bool:
+        """True when every free parameter ended inside its bounds with a resolved interval."""
+        return not self.problems
 
     def as_json(self) -> dict[str, object]:
         short = {v: k for k, v in ALIASES.items()}
         out: dict[str, object] = {short[n]: getattr(self.fitted, n) for n in self.free}
-        out["ci95"] = {short[n]: list(self.ci95[n]) for n in self.free}
+        out["identifiable"] = self.identifiable
+        out["problems"] = list(self.problems)
+        out["status"] = {short[n]: self.status.get(n, OK) for n in self.free}
+        ci = {n: self.ci95.get(n) for n in self.free}
+        out["ci95"] = {short[n]: (None if v is None else list(v)) for n, v in ci.items()}
+        out["coherence"] = dict(self.coherence)
         out["modes_hz"] = list(self.modes_after_hz)
         out["modes_before_hz"] = list(self.modes_before_hz)
         out["residual"] = self.residual
@@ -250,6 +289,15 @@ class SpectralFit:
         }
         self.measured = body_spectra(decimated.get("npts"), decimated.get("patient"), self.welch,
                                      body_conditioning=body_conditioning)
+        self.coherence = self._coherence(decimated, body_conditioning, duration)
+        responding = [c for c, share in self.coherence.items() if share >= MIN_COHERENT_FRACTION]
+        if not responding:
+            shares = ", ".join(f"{c} {100 * v:.0f} %" for c, v in self.coherence.items())
+            raise FitError(
+                f"the measured IMUs do not respond to the floor over {self.config.band_hz[0]:g}-"
+                f"{self.config.band_hz[1]:g} Hz: coherence with the floor is above the noise level in only {shares} "
+                f"of the band (need {100 * MIN_COHERENT_FRACTION:.0f} %); there is nothing to identify"
+            )
         freq = self.welch.freq_hz()
         quiet = (freq >= 0.3 * fs) & (freq <= 0.45 * fs)
         # Noise floors: white for the accelerations; for roll, white on the rate, times (2 pi f)^2.
@@ -262,6 +310,41 @@ class SpectralFit:
         self._log_meas = {c: np.log(np.maximum(self.measured[c].psd[self._band], 1e-30)) for c in self.channels}
         self._free = self.config.free
         self.evaluations = 0
+
+    def _coherence(self, bodies: dict[str, _Series], body_conditioning: ConditioningConfig | None,
+                   duration_s: float) -> dict[str, float]:
+        """Share of the band's bins where a measured channel is coherent with the floor.
+
+        Per bin, the largest magnitude-squared coherence between the channel and any of the
+        floor's six channels (which of them drives it depends on the mounting) is compared with
+        the level that zero coherence exceeds with probability ``COHERENCE_ALPHA``: for K
+        independent segments P(C > c) = (1 - c)^(K - 1) (G. C. Carter, C. H. Knapp and A. H.
+        Nuttall, "Estimation of the magnitude-squared coherence function via overlapped fast
+        Fourier transform processing", IEEE Trans. Audio Electroacoust. 21(4), 1973). K is taken
+        as the number of non-overlapping segments, which errs on the side of a higher threshold.
+        """
+        rot = sensor_to_sae(body_conditioning or ConditioningConfig())
+        w = self.welch
+        k_segments = max(2, int(duration_s // self.config.segment_s))
+        threshold = 1.0 - COHERENCE_ALPHA ** (1.0 / (k_segments - 1))
+        floor = [x for x in np.column_stack([self._acc, self._gyro]).T if np.ptp(x) > 0.0]  # constant: no input
+        out: dict[str, float] = {}
+        for name, series in bodies.items():
+            acc = np.asarray(series.linear_acceleration) @ rot.T
+            gyro = np.asarray(series.angular_velocity) @ rot.T
+            channels = {f"{name}_vertical": -acc[:, 2]}
+            if name == "npts":
+                channels["npts_roll"] = gyro[:, 0]
+            for channel, y in channels.items():
+                best = np.zeros(0)
+                if np.ptp(y) > 0.0 and np.isfinite(y).all():  # a constant channel responds to nothing
+                    for x in floor:
+                        freq, coh = signal.coherence(x, y, fs=w.fs_hz, window=("hamming"), nperseg=w.nperseg,
+                                                     noverlap=w.noverlap, nfft=w.nfft)
+                        band = (freq >= self.config.band_hz[0]) & (freq <= self.config.band_hz[1])
+                        best = coh[band] if best.size == 0 else np.maximum(best, coh[band])
+                out[channel] = float(np.mean(best > threshold)) if best.size else 0.0
+        return {c: out[c] for c in CHANNELS if c in out}
 
     # --- model side ----------------------------------------------------------------------------
 
@@ -308,21 +391,14 @@ class SpectralFit:
         sol = optimize.least_squares(self.residuals, x0, bounds=(lo, hi), method="trf", x_scale=1.0,
                                      diff_step=1e-3, max_nfev=self.config.max_evaluations, xtol=1e-6, ftol=1e-8)
         fitted = self.params_from(sol.x)
-        jac = sol.jac
-        n_res = sol.fun.size
-        dof = max(1, n_res - len(self._free))
-        s2 = float(sol.fun @ sol.fun) / dof
+        s2 = float(sol.fun @ sol.fun) / max(1, sol.fun.size - len(self._free))
         # Adjacent Welch bins of a Hamming window are correlated over ~1.8 bins, so the
         # effective number of independent residuals is smaller than n_res.
         s2 *= 1.8
-        try:
-            cov = np.linalg.inv(jac.T @ jac) * s2
-        except np.linalg.LinAlgError:
-            raise FitError(f"the fitted parameters {', '.join(self._free)} are not jointly identifiable "
-                           "(singular Jacobian); fix some of them with --free") from None
-        sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-        ci = {n: (float(np.exp(v - 1.96 * s)), float(np.exp(v + 1.96 * s)))
-              for n, v, s in zip(self._free, sol.x, sigma, strict=True)}
+        ci, status, problems = self._intervals(sol, lo, hi, s2)
+        for c, share in self.coherence.items():
+            if share < MIN_COHERENT_FRACTION:
+                problems.append(f"{c} is barely coherent with the floor ({100 * share:.0f} % of the band)")
         try:
             modes_before, modes_after = modes(start).undamped_hz, modes(fitted).undamped_hz
         except ParameterError as exc:
@@ -347,7 +423,48 @@ class SpectralFit:
             measured=self.measured,
             predicted_before=before,
             predicted_after=after,
+            status=status,
+            problems=tuple(problems),
+            coherence=dict(self.coherence),
         )
+
+    def _intervals(self, sol: optimize.OptimizeResult, lo: np.ndarray, hi: np.ndarray,
+                   s2: float) -> tuple[dict[str, tuple[float, float] | None], dict[str, str], list[str]]:
+        """Linearized 95 % intervals, or why a parameter has none (bound, unresolved direction).
+
+        cov = s^2 (J^T J)^-1, computed from the SVD of J so that a near-singular direction is
+        seen rather than inverted into a meaningless (zero or astronomic) width.
+        """
+        _, sv, vt = np.linalg.svd(sol.jac, full_matrices=False)
+        kept = sv > RCOND * sv[0] if sv.size and sv[0] > 0 else np.zeros(sv.size, dtype=bool)
+        # A parameter loading on a dropped direction is not resolved by the data.
+        null_load = np.sum(vt[~kept] ** 2, axis=0) if (~kept).any() else np.zeros(len(self._free))
+        inv_sv2 = np.where(kept, 1.0 / np.where(kept, sv, 1.0) ** 2, 0.0)
+        var = s2 * np.sum(vt**2 * inv_sv2[:, None], axis=0)
+        ci: dict[str, tuple[float, float] | None] = {}
+        status: dict[str, str] = {}
+        problems: list[str] = []
+        edge = 1e-3  # in log units: 0.1 % from a bound is on it
+        for j, name in enumerate(self._free):
+            x = float(sol.x[j])
+            half = 1.96 * math.sqrt(max(float(var[j]), 0.0))
+            if sol.active_mask[j] < 0 or x - lo[j] < edge:
+                status[name], why = AT_LOWER_BOUND, f"at its lower bound {FITTABLE[name][0]:g}"
+            elif sol.active_mask[j] > 0 or hi[j] - x < edge:
+                status[name], why = AT_UPPER_BOUND, f"at its upper bound {FITTABLE[name][1]:g}"
+            elif null_load[j] > 0.01:
+                status[name], why = UNRESOLVED, "unresolved: it trades off against the others (near-singular Jacobian)"
+            elif half > math.log(MAX_CI_FACTOR):
+                status[name] = UNRESOLVED
+                why = f"unresolved: its 95 % interval spans more than a factor {MAX_CI_FACTOR:g} either way"
+            else:
+                status[name], why = OK, ""
+            if status[name] == OK:
+                ci[name] = (math.exp(x - half), math.exp(x + half))
+            else:
+                ci[name] = None
+                problems.append(f"{name} {why}")
+        return ci, status, problems
 
     def _jacobian(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
         jac = np.zeros((r.size, x.size))

@@ -290,14 +290,6 @@ class SpectralFit:
         self.measured = body_spectra(decimated.get("npts"), decimated.get("patient"), self.welch,
                                      body_conditioning=body_conditioning)
         self.coherence = self._coherence(decimated, body_conditioning, duration)
-        responding = [c for c, share in self.coherence.items() if share >= MIN_COHERENT_FRACTION]
-        if not responding:
-            shares = ", ".join(f"{c} {100 * v:.0f} %" for c, v in self.coherence.items())
-            raise FitError(
-                f"the measured IMUs do not respond to the floor over {self.config.band_hz[0]:g}-"
-                f"{self.config.band_hz[1]:g} Hz: coherence with the floor is above the noise level in only {shares} "
-                f"of the band (need {100 * MIN_COHERENT_FRACTION:.0f} %); there is nothing to identify"
-            )
         freq = self.welch.freq_hz()
         quiet = (freq >= 0.3 * fs) & (freq <= 0.45 * fs)
         # Noise floors: white for the accelerations; for roll, white on the rate, times (2 pi f)^2.
@@ -387,6 +379,16 @@ class SpectralFit:
                 f"cannot identify {', '.join(weak)} from {', '.join(self.channels)} over "
                 f"{self.config.band_hz[0]}-{self.config.band_hz[1]} Hz (sensitivity below "
                 f"{self.config.min_sensitivity}); fix them (--free) or add the IMU that sees them"
+            )
+        # Then the data: a model that could see the parameters is no use if the measured IMUs
+        # do not respond to the floor at all (pure noise matches some spectrum all the same).
+        if not any(share >= MIN_COHERENT_FRACTION for share in self.coherence.values()):
+            shares = ", ".join(f"{c} {100 * v:.0f} %" for c, v in self.coherence.items())
+            raise FitError(
+                f"cannot identify {', '.join(self._free)}: the measured IMUs do not respond to the floor over "
+                f"{self.config.band_hz[0]:g}-"
+                f"{self.config.band_hz[1]:g} Hz: coherence with the floor is above the noise level in only {shares} "
+                f"of the band (need {100 * MIN_COHERENT_FRACTION:.0f} %)"
             )
         sol = optimize.least_squares(self.residuals, x0, bounds=(lo, hi), method="trf", x_scale=1.0,
                                      diff_step=1e-3, max_nfev=self.config.max_evaluations, xtol=1e-6, ftol=1e-8)

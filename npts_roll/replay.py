@@ -170,8 +170,18 @@ def _remove_stale_staging(out: Path) -> None:
     """Remove staging directories left by a run that was killed (SIGKILL) and is gone."""
     for entry in out.glob(f"{_STAGING_PREFIX}*"):
         pid = entry.name[len(_STAGING_PREFIX):]
-        if pid.isdigit() and int(pid) != os.getpid() and not Path(f"/proc/{pid}").exists() and entry.is_dir():
+        if pid.isdigit() and int(pid) != os.getpid() and not _running(int(pid)) and entry.is_dir():
             shutil.rmtree(entry, ignore_errors=True)
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)  # signal 0: only asks whether the process exists (kill(2))
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, under another user
+        return True
+    return True
 
 
 def _commit(staging: Path, out: Path) -> None:
@@ -203,11 +213,18 @@ def _remove(path: Path) -> None:
 
 
 def _discard(staging: Path, created: list[Path]) -> None:
-    """Remove what a failed run wrote: the staging directory, then the directories it created."""
-    shutil.rmtree(staging, ignore_errors=True)
-    for directory in reversed(created):  # innermost first; only if still empty
-        with contextlib.suppress(OSError):
-            directory.rmdir()
+    """Remove what a failed run wrote: the staging directory, then the directories it created.
+
+    A second Ctrl-C waits until this is done, rather than leave half of it.
+    """
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        shutil.rmtree(staging, ignore_errors=True)
+        for directory in reversed(created):  # innermost first; only if still empty
+            with contextlib.suppress(OSError):
+                directory.rmdir()
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
 
 
 def _output_error(exc: OSError, out: Path, staging: Path) -> OutputError:

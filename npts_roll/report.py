@@ -155,7 +155,10 @@ class ReportWorker:
         return None if self._proc is None else int(self._proc.pid)
 
     def start(self) -> ReportWorker:
-        if "fork" in mp.get_all_start_methods():
+        # A daemonic process (a pool's worker) may not have children: draw in-process there.
+        # PR_SET_PDEATHSIG follows the forking *thread*; the worker lives only within the call
+        # that started it, so the thread outlives it.
+        if "fork" in mp.get_all_start_methods() and not mp.current_process().daemon:
             ctx = mp.get_context("fork")
             parent, child = ctx.Pipe()
             self._proc = ctx.Process(target=_worker, args=(child, os.getpid()), daemon=True)

@@ -162,16 +162,21 @@ def test_a_signal_during_start_up_is_one_line(tmp_path: Path, sig: signal.Signal
     assert_nothing_left(proc.pid)
 
 
-@pytest.mark.parametrize(("sig", "status"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+@pytest.mark.parametrize(("sig", "status", "to_group"),
+                         [(signal.SIGINT, 130, False), (signal.SIGTERM, 143, False), (signal.SIGINT, 130, True)],
+                         ids=["SIGINT", "SIGTERM", "Ctrl-C to the process group"])
 def test_a_signal_mid_run_ends_the_report_worker_and_removes_what_was_written(
-    tmp_path: Path, sig: signal.Signals, status: int
+    tmp_path: Path, sig: signal.Signals, status: int, to_group: bool
 ) -> None:
     out = tmp_path / "out"
     proc = spawn("replay", str(BUNDLED), "--offline", "--out", str(out))
     wait_until("the staging directory and the report worker", lambda: bool(staging(out) and children_of(proc.pid)),
                proc)
     worker = children_of(proc.pid)
-    proc.send_signal(sig)
+    if to_group:  # as a terminal's Ctrl-C does: the worker gets it too, and leaves it to its parent
+        os.killpg(proc.pid, sig)
+    else:
+        proc.send_signal(sig)
     code, _, err = finish(proc)
     assert code == status, err
     line = one_line(err)

@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import signal
 import sys
+import threading
 from collections.abc import Callable, Sequence
 from types import FrameType
 
@@ -45,7 +47,21 @@ class Terminated(KeyboardInterrupt):
         self.signum = signum
 
 
-def _raise_terminated(signum: int, frame: FrameType | None) -> None:
+def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
+    """SIGINT -> KeyboardInterrupt, SIGTERM -> Terminated, but never inside a finalizer.
+
+    An exception raised in a ``__del__`` (or in the import machinery's lock callbacks) is printed
+    as "Exception ignored in ..." and dropped, and the command would run on. There the signal
+    is sent again a moment later, to be raised in ordinary code.
+    """
+    f = frame
+    while f is not None:
+        if f.f_code.co_name == "__del__" or f.f_code.co_filename.startswith("<frozen importlib"):
+            threading.Timer(0.01, os.kill, (os.getpid(), signum)).start()
+            return
+        f = f.f_back
+    if signum == signal.SIGINT:
+        raise KeyboardInterrupt
     raise Terminated(signum)
 
 
@@ -124,8 +140,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _arm(verb: str, args: argparse.Namespace) -> None:
     """After start-up: signals raise (KeyboardInterrupt, Terminated), or go to rclpy's handlers."""
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL if _owns_signals(verb, args) else _raise_terminated)
+    owned = _owns_signals(verb, args)
+    signal.signal(signal.SIGINT, signal.default_int_handler if owned else _raise_interrupt)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL if owned else _raise_interrupt)
     if _EARLY_SIGNALS:
         signum = _EARLY_SIGNALS[0]
         if signum == signal.SIGINT:

@@ -167,10 +167,13 @@ class ReportWorker:
             masked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
             try:
                 self._proc.start()
+                self._conn = parent
+                child.close()
+                # Dropped while masked: a pending signal handled in its __del__ would be lost
+                # ("Exception ignored in ... __del__") and the run would go on.
+                del child
             finally:
                 signal.pthread_sigmask(signal.SIG_SETMASK, masked)
-            child.close()
-            self._conn = parent
         return self
 
     def submit(self, *args: Any, **kwargs: Any) -> None:

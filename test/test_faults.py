@@ -219,6 +219,27 @@ def test_sigkill_leaves_no_process_and_the_next_run_into_the_same_directory_work
     assert not staging(out) and (out / "summary.json").exists()
 
 
+FINALIZER_SCRIPT = """
+import signal, sys, time
+from npts_roll import cli
+signal.signal(signal.SIGINT, cli._raise_interrupt)
+class Dropped:
+    def __del__(self):
+        cli._raise_interrupt(signal.SIGINT, sys._getframe())  # as if SIGINT came in right here
+try:
+    Dropped()  # dropped at once: __del__ runs, and an exception raised in it would be ignored
+    time.sleep(10)
+    print("ran on")
+except KeyboardInterrupt:
+    print("interrupted")
+"""
+
+
+def test_a_signal_that_lands_in_a_finalizer_is_not_lost() -> None:
+    done = subprocess.run([sys.executable, "-c", FINALIZER_SCRIPT], capture_output=True, text=True, timeout=60)
+    assert done.stdout.strip() == "interrupted" and done.stderr == "", done.stdout + done.stderr
+
+
 # --- output faults ----------------------------------------------------------------------------
 
 

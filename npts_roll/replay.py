@@ -123,6 +123,11 @@ def offline(
                                conditioning=conditioning, write_mcap=write_mcap)
         except OSError as exc:
             raise _output_error(exc, out, staging) from None
+        except BagError as exc:
+            if str(staging) not in str(exc):
+                raise
+            # The bag writer's own refusal (it could not create predictions.mcap): the user's path.
+            raise OutputError(str(exc).replace(str(staging), str(out))) from None
         _commit(staging, out)
         return summary
     except BaseException as exc:

@@ -273,6 +273,16 @@ def test_replay_into_a_full_filesystem_is_one_line_and_leaves_nothing(tmp_path: 
             assert list(mnt.iterdir()) == []
 
 
+def test_replay_out_of_inodes_names_the_users_path_not_the_staging_one(tmp_path: Path) -> None:
+    # Room for the staging directory only: the bag writer itself cannot create predictions.mcap.
+    with tmpfs(tmp_path / "inodes", "size=4m,nr_inodes=2") as mnt:
+        done = run_cli("replay", str(BUNDLED), "--offline", "--out", str(mnt), "--no-plot")
+        assert done.returncode == 2, done.stderr
+        line = one_line(done.stderr)
+        assert f"{mnt / 'predictions.mcap'}: No space left on device" in line and ".partial-" not in line
+        assert list(mnt.iterdir()) == []
+
+
 def test_replay_into_a_read_only_filesystem_is_one_line(tmp_path: Path) -> None:
     with tmpfs(tmp_path / "ro", "ro,size=64k") as mnt:
         for out in (mnt / "o", mnt):

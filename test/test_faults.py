@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -247,6 +248,8 @@ def test_a_signal_that_lands_in_a_finalizer_is_not_lost() -> None:
 def tmpfs(path: Path, options: str) -> Iterator[Path]:
     """A tmpfs at ``path`` (CI runs as root, where a read-only *directory* stops nothing)."""
     path.mkdir()
+    if shutil.which("mount") is None or shutil.which("umount") is None:
+        pytest.skip("no mount/umount command on this machine")
     done = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)], capture_output=True, text=True)
     if done.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here ({done.stderr.strip() or done.returncode}); needs root in a "

@@ -22,6 +22,7 @@ import argparse
 import importlib
 import math
 import select
+import signal
 import sys
 import termios
 import time
@@ -276,7 +277,24 @@ def run_live(args: argparse.Namespace) -> int:
         source.close()
         raise
     checker = Checker(source)
-    rclpy.init(args=["npts-roll replay", "--ros-args", *args.ros_args] if getattr(args, "ros_args", None) else None)
+    # Our own argv only: rcl would read the process's (--remap A:=B among them) as its deprecated
+    # remapping syntax and warn about it on stderr.
+    rclpy.init(args=["npts-roll replay", "--ros-args", *args.ros_args] if getattr(args, "ros_args", None)
+               else ["npts-roll replay"])
+    # SIGINT and SIGTERM stop playback between two messages (rclpy's handlers would shut the
+    # context down under the executor, a raised KeyboardInterrupt could fall between a publish and
+    # its count): the bag is closed, the true count printed, the exit status 130 or 143.
+    stop: list[str] = []
+
+    def on_signal(signum: int, frame: object) -> None:
+        stop.append(signal.Signals(signum).name)
+
+    def check() -> None:
+        if stop:
+            raise _Stopped
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
     node = rclpy.create_node("npts_roll_player")
     reliability = ReliabilityPolicy.RELIABLE if args.qos_reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
     qos = QoSProfile(depth=1000, reliability=reliability)
@@ -317,16 +335,17 @@ def run_live(args: argparse.Namespace) -> int:
             node.count_publishers(name) == 0 for name in recorded_names)
 
     deadline = time.monotonic() + args.wait_subscribers
-    while time.monotonic() < deadline and waiting():
+    while time.monotonic() < deadline and waiting() and not stop:
         executor.spin_once(timeout_sec=0.05)
     if recorded_names:
         # Seeing the node's publishers does not mean it has seen our subscriptions yet (discovery
         # runs both ways at its own pace): give it a moment, or its first answers go unrecorded.
         settle = time.monotonic() + 0.5
-        while time.monotonic() < settle:
+        while time.monotonic() < settle and not stop:
             executor.spin_once(timeout_sec=0.05)
-    if args.delay > 0:
-        time.sleep(args.delay)
+    delay_end = time.monotonic() + args.delay
+    while time.monotonic() < delay_end and not stop:
+        time.sleep(min(0.05, max(delay_end - time.monotonic(), 0.0)))
     total, first_ns, last_ns, estimated = _window(source, args, plan)
     meter = Progress(total, first_ns, last_ns, args.rate, estimated=estimated)
     played = 0
@@ -336,7 +355,7 @@ def run_live(args: argparse.Namespace) -> int:
     paused = args.start_paused
     pause_started = time.monotonic()
     unacked: list[str] = []
-    interrupted = False
+    interrupted: str | None = None
 
     def show(bag_ns: int) -> None:
         if progress and meter.due(time.monotonic()):
@@ -344,6 +363,7 @@ def run_live(args: argparse.Namespace) -> int:
             print("\r" + meter.line(time.monotonic(), done, bag_ns, paused=paused), end="", file=sys.stderr, flush=True)
 
     try:
+        check()
         with _Keys() as keys:
             while True:
                 wall0 = time.monotonic()
@@ -361,12 +381,15 @@ def run_live(args: argparse.Namespace) -> int:
                         executor.spin_once(timeout_sec=0.05)
                         wall0 += time.monotonic() - pause_started
                         show(log_ns)
+                        check()
                     due = wall0 + (log_ns - bag0) * 1e-9 / args.rate
                     while (wait := due - time.monotonic()) > 0:
                         executor.spin_once(timeout_sec=min(wait, 0.01))
                         show(bag0 + int((time.monotonic() - wall0) * args.rate * 1e9))
+                        check()
                     pubs[topic].publish(raw)
-                    played += 1
+                    played += 1  # a signal is only acted on in check(): the count is true
+                    check()
                     if clock_pub is not None and time.monotonic() - last_clock >= 1.0 / args.clock:
                         from rosgraph_msgs.msg import Clock
 
@@ -394,8 +417,11 @@ def run_live(args: argparse.Namespace) -> int:
             settle = time.monotonic() + (2.0 if sink else 0.0)
             while time.monotonic() < settle:
                 executor.spin_once(timeout_sec=0.05)
+                check()
+    except _Stopped:
+        interrupted = stop[0]
     except KeyboardInterrupt:
-        interrupted = True
+        interrupted = "SIGINT"
     finally:
         if progress:
             print(file=sys.stderr)
@@ -404,8 +430,16 @@ def run_live(args: argparse.Namespace) -> int:
         node.destroy_node()
         rclpy.try_shutdown()
         source.close()
-    print(final_report(args, played, skipped, unacked, interrupted=interrupted, recorded=recorded if sink else None))
-    return 130 if interrupted else 0
+    print(final_report(args, played, skipped, unacked, interrupted=interrupted is not None,
+                       recorded=recorded if sink else None), flush=True)
+    if interrupted is not None:
+        print(f"npts-roll replay: interrupted by {interrupted}", file=sys.stderr)
+        return 128 + int(signal.Signals[interrupted])
+    return 0
+
+
+class _Stopped(Exception):
+    """A SIGINT or SIGTERM was received: playback stops at this safe point."""
 
 
 def final_report(args: argparse.Namespace, played: int, skipped: Counter[str], unacked: list[str], *,

@@ -310,3 +310,39 @@ def test_live_replay_of_a_vendor_topic_names_the_nested_imu_to_play(tmp_path: Pa
     assert run.returncode == 2 and run.stderr.count("\n") == 1, run.stderr
     assert "vendor_msgs/msg/ImuStamped is not installed" in run.stderr
     assert "give --topics /vendor/imu.imu" in run.stderr
+
+
+@pytest.mark.parametrize(("signum", "status"), [(2, 130), (15, 143)], ids=["SIGINT", "SIGTERM"])
+def test_an_interrupted_live_replay_closes_its_recording_and_says_what_it_published(
+    tmp_path: Path, signum: int, status: int
+) -> None:
+    import signal
+
+    n = 20000  # 20 s at 1 kHz: interrupted well before the end
+    topic = f"/interrupt_{os.getpid()}_{signum}/imu"
+    imu = _hand_imu(n)
+    bag = tmp_path / "long"
+    with write_bag(bag, storage="mcap") as sink:
+        sink.add_topic(topic, "sensor_msgs/msg/Imu")
+        sink.write_raw_batch(topic, imu.stamp_ns, encode_imu_batch(imu))
+    sub = _start_subscriber(topic, "sensor_msgs/msg/Imu", n, idle_s=3.0)
+    recorded = tmp_path / "recorded"
+    play = subprocess.Popen([sys.executable, "-m", "npts_roll.cli", "replay", str(bag), "--no-progress",
+                             "--wait-subscribers", "20", "--record", str(recorded), "--namespace", f"/nobody_{os.getpid()}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert sub.stdout is not None
+        assert sub.stdout.readline().strip() == "receiving"
+        time.sleep(0.5)
+        play.send_signal(signal.Signals(signum))
+        out, err = play.communicate(timeout=60)
+    finally:
+        got = _finish(sub)
+    assert play.returncode == status
+    assert err == f"npts-roll replay: interrupted by {signal.Signals(signum).name}\n"
+    line = out.strip().splitlines()[-1]
+    published = int(line.split()[1])
+    assert 0 < published < n and "interrupted before the end" in line
+    assert got["count"] <= published  # nothing arrives that was not counted as published
+    with open_bag(recorded, allow_empty=True) as src:  # the recording was closed, not cut off
+        assert src.message_count == 0  # no node ran: nothing to record, but a readable bag

@@ -24,8 +24,8 @@ setup(
     python_requires=">=3.11",
     entry_points={
         "console_scripts": [
-            f"roll_node = {PACKAGE}.node:main",
-            f"npts-roll = {PACKAGE}.cli:main",
+            f"roll_node = {PACKAGE}.ros.node:main",
+            f"npts-roll = {PACKAGE}.cli.main:main",
         ],
     },
 )

@@ -1,4 +1,4 @@
-"""Reading and writing a 278 s, 1 kHz Imu bag: rosbags alone versus npts_roll.bags / npts_roll.cdr.
+"""Reading and writing a 278 s, 1 kHz Imu bag: rosbags alone versus npts_roll.io.bags / npts_roll.io.cdr.
 
 Writes the bag to a temporary directory, then times, in one run and side by side:
 

@@ -352,7 +352,7 @@ def measure(listener: Listener, target: str, rate_hz: float, seconds: float, nod
         cmd = [sys.executable, __file__, "--role", target, "--namespace", namespace]
         ready = f"bench {target.replace('_', ' ')} ready"
     else:
-        cmd = [sys.executable, "-m", "npts_roll.node", "--ros-args", "-r", f"__ns:={namespace}", *node_args]
+        cmd = [sys.executable, "-m", "npts_roll.ros.node", "--ros-args", "-r", f"__ns:={namespace}", *node_args]
         ready = "npts_roll roll_node ready"
     listener.watch(namespace)
     target_proc = Proc(cmd)

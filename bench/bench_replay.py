@@ -17,9 +17,9 @@ from pathlib import Path
 
 from rosbags.highlevel import AnyReader
 
-from npts_roll.makebag import BagSpec, make_bag
-from npts_roll.params import RollParams
-from npts_roll.replay import offline
+from npts_roll.core.params import RollParams
+from npts_roll.tools.makebag import BagSpec, make_bag
+from npts_roll.tools.replay import offline
 
 
 def bare_iteration(bag: Path) -> tuple[float, int]:

@@ -24,7 +24,7 @@ from scipy import signal
 # Runnable from a plain checkout: the package lives next to bench/.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from npts_roll.spectra import RollingWelch, WelchConfig
+from npts_roll.analysis.spectra import RollingWelch, WelchConfig
 
 FS_HZ = 1000.0
 K_SEGMENTS = 30

@@ -40,7 +40,7 @@ def main() -> int:
 
     listener = Listener()
     listener.watch(namespace)
-    node = Proc([sys.executable, "-m", "npts_roll.node", "--ros-args", "-r", f"__ns:={namespace}"])
+    node = Proc([sys.executable, "-m", "npts_roll.ros.node", "--ros-args", "-r", f"__ns:={namespace}"])
     rows: list[tuple[float, float, float, int, int, dict[str, str]]] = []
     try:
         node.wait_for("npts_roll roll_node ready")

@@ -12,8 +12,8 @@ import yaml
 from numpy.testing import assert_array_equal
 
 from npts_roll import bags, cdr
-from npts_roll.cdr import ImuBatch
-from npts_roll.errors import BagError
+from npts_roll.core.errors import BagError
+from npts_roll.io.cdr import ImuBatch
 
 if TYPE_CHECKING:
     from collections.abc import Iterator, Mapping
@@ -748,7 +748,7 @@ def test_offline_replay_of_a_nested_imu_names_it_in_the_summary(tmp_path: Path) 
     bag = _write_vendor_bag(tmp_path / "vendor", "ros1", two_deep=True, n=2500, period_ns=2_500_000)  # 400 Hz
     for k, extra in enumerate([[], ["--topic", "/vendor/imu.data.imu"]]):
         out = tmp_path / f"out{k}"
-        run = subprocess.run([sys.executable, "-m", "npts_roll.cli", "replay", str(bag), "--offline", "--no-plot",
+        run = subprocess.run([sys.executable, "-m", "npts_roll.cli.main", "replay", str(bag), "--offline", "--no-plot",
                               "--out", str(out), *extra], capture_output=True, text=True, timeout=300)
         assert run.returncode == 0, run.stderr
         summary = json.loads((out / "summary.json").read_text())

@@ -11,8 +11,8 @@ import pytest
 from numpy.testing import assert_array_equal
 
 from npts_roll import cdr
-from npts_roll.cdr import ImuBatch
-from npts_roll.errors import BagError
+from npts_roll.core.errors import BagError
+from npts_roll.io.cdr import ImuBatch
 
 if TYPE_CHECKING:
     from collections.abc import Callable

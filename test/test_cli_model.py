@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 
 from npts_roll import model
-from npts_roll.integrate import simulate
-from npts_roll.params import RollParams
+from npts_roll.core.integrate import simulate
+from npts_roll.core.params import RollParams
+from npts_roll.tools.settings import save_params
 
 
 def cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "npts_roll.cli", *args], capture_output=True, text=True, timeout=120)
+    return subprocess.run([sys.executable, "-m", "npts_roll.cli.main", *args], capture_output=True, text=True, timeout=120)
 
 
 def test_modes_json_matches_the_library_and_is_ascending(tmp_path) -> None:
@@ -24,7 +25,7 @@ def test_modes_json_matches_the_library_and_is_ascending(tmp_path) -> None:
     assert doc["undamped_hz"] == pytest.approx(list(m.undamped_hz))
     assert doc["damped_hz"] == sorted(doc["damped_hz"])
     params = tmp_path / "stiff.yaml"
-    RollParams(K_n_per_m=4 * 330000.0).save_yaml(params)
+    save_params(RollParams(K_n_per_m=4 * 330000.0), params)
     stiff = json.loads(cli("modes", "--params", str(params), "--json").stdout)
     # Roll frequency scales with sqrt(K): four times K, twice the frequency.
     assert stiff["undamped_hz"][0] == pytest.approx(2 * doc["undamped_hz"][0], rel=0.01)
@@ -47,7 +48,7 @@ def test_simulate_writes_one_row_per_sample_matching_the_library(tmp_path) -> No
     assert table.shape == (t.size, 11)
     w = np.zeros((t.size, 6))
     w[:, [0, 1, 3, 4, 5]] = floor[:, 1:]
-    from npts_roll.integrate import IntegratorConfig
+    from npts_roll.core.integrate import IntegratorConfig
 
     ref = simulate(RollParams(), t, w, IntegratorConfig(dt_s=0.0005))
     np.testing.assert_allclose(table[:, 7], ref.outputs[:, 0], rtol=1e-8, atol=1e-9)

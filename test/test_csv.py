@@ -12,19 +12,19 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-from npts_roll.bags import open_bag, read_imu, write_bag
-from npts_roll.cdr import ImuBatch, encode_imu_batch
-from npts_roll.conditioning import ConditioningConfig
-from npts_roll.csvio import read_csv_imu
-from npts_roll.errors import InputDataError
-from npts_roll.measured import MeasuredChannels, SensorAxes, null_unmeasured
-from npts_roll.replay import offline
+from npts_roll.core.conditioning import ConditioningConfig
+from npts_roll.core.errors import InputDataError
+from npts_roll.core.measured import MeasuredChannels, SensorAxes, null_unmeasured
+from npts_roll.io.bags import open_bag, read_imu, write_bag
+from npts_roll.io.cdr import ImuBatch, encode_imu_batch
+from npts_roll.io.csvio import read_csv_imu
+from npts_roll.tools.replay import offline
 
 FS_HZ = 400.0
 
 
 def cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "npts_roll.cli", *args], capture_output=True, text=True, timeout=300)
+    return subprocess.run([sys.executable, "-m", "npts_roll.cli.main", *args], capture_output=True, text=True, timeout=300)
 
 
 def _write(path: Path, header: str, rows: list[list[float]] | np.ndarray) -> Path:

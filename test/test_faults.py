@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from npts_roll.bags import open_bag, write_bag
-from npts_roll.cdr import ImuBatch, encode_imu_batch
+from npts_roll.io.bags import open_bag, write_bag
+from npts_roll.io.cdr import ImuBatch, encode_imu_batch
 
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED = REPO / "bags" / "arterial_small"
@@ -39,12 +39,12 @@ OUTPUTS = ("predictions.mcap", "psd.csv", "report.png", "summary.json")
 
 
 def spawn(*args: str, python_flags: tuple[str, ...] = ()) -> subprocess.Popen[str]:
-    return subprocess.Popen([sys.executable, *python_flags, "-m", "npts_roll.cli", *args], stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, *python_flags, "-m", "npts_roll.cli.main", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
 
 
 def run_cli(*args: str, python_flags: tuple[str, ...] = ()) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, *python_flags, "-m", "npts_roll.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, *python_flags, "-m", "npts_roll.cli.main", *args], capture_output=True,
                           text=True, timeout=300)
 
 

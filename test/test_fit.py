@@ -8,17 +8,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from npts_roll.bags import open_bag, read_imu, write_bag
-from npts_roll.cdr import ImuBatch, encode_imu_batch
-from npts_roll.identify import FITTABLE
-from npts_roll.makebag import BagSpec, make_bag
-from npts_roll.params import RollParams
+from npts_roll.analysis.identify import FITTABLE
+from npts_roll.core.params import RollParams
+from npts_roll.io.bags import open_bag, read_imu, write_bag
+from npts_roll.io.cdr import ImuBatch, encode_imu_batch
+from npts_roll.tools.makebag import BagSpec, make_bag
+from npts_roll.tools.settings import load_params, save_params
 
 TRUE = RollParams(K_n_per_m=280000.0, k_n_per_m=9500.0, C_ns_per_m=1400.0, c_ns_per_m=75.0)  # not the paper's
 
 
 def cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "npts_roll.cli", *args], capture_output=True, text=True, timeout=300)
+    return subprocess.run([sys.executable, "-m", "npts_roll.cli.main", *args], capture_output=True, text=True, timeout=300)
 
 
 @pytest.fixture(scope="module")
@@ -30,8 +31,8 @@ def road_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_fit_started_50_percent_away_recovers_the_parameters(road_bag: Path, tmp_path: Path) -> None:
     start = tmp_path / "start.yaml"
-    TRUE.replace(K_n_per_m=1.5 * TRUE.K_n_per_m, k_n_per_m=0.5 * TRUE.k_n_per_m, C_ns_per_m=1.5 * TRUE.C_ns_per_m,
-                 c_ns_per_m=0.5 * TRUE.c_ns_per_m).save_yaml(start)
+    save_params(TRUE.replace(K_n_per_m=1.5 * TRUE.K_n_per_m, k_n_per_m=0.5 * TRUE.k_n_per_m,
+                             C_ns_per_m=1.5 * TRUE.C_ns_per_m, c_ns_per_m=0.5 * TRUE.c_ns_per_m), start)
     fitted = tmp_path / "fitted.yaml"
     out = cli("fit", str(road_bag), "--params", str(start), "--json", "--out", str(fitted))
     assert out.returncode == 0, out.stderr
@@ -46,7 +47,7 @@ def test_fit_started_50_percent_away_recovers_the_parameters(road_bag: Path, tmp
     assert doc["residual"] < doc["residual_before"]
     assert len(doc["modes_hz"]) == 3
     # The parameters file is one the node (and every tool) accepts.
-    loaded = RollParams.load_yaml(fitted)
+    loaded = load_params(fitted)
     assert loaded.K_n_per_m == pytest.approx(doc["K"])
 
 
@@ -109,8 +110,8 @@ def test_pure_noise_on_every_imu_is_refused_for_lack_of_coherence(tmp_path: Path
 
 def test_a_good_fit_of_the_bundled_bag_recovers_the_papers_values_and_is_identifiable(tmp_path: Path) -> None:
     start = tmp_path / "start.yaml"
-    RollParams().replace(K_n_per_m=1.5 * PAPER["K"], k_n_per_m=0.5 * PAPER["k"], C_ns_per_m=1.5 * PAPER["C"],
-                         c_ns_per_m=0.5 * PAPER["c"]).save_yaml(start)
+    save_params(RollParams().replace(K_n_per_m=1.5 * PAPER["K"], k_n_per_m=0.5 * PAPER["k"],
+                                     C_ns_per_m=1.5 * PAPER["C"], c_ns_per_m=0.5 * PAPER["c"]), start)
     fitted = tmp_path / "fitted.yaml"
     out = cli("fit", str(BUNDLED), "--params", str(start), "--json", "--out", str(fitted))
     assert out.returncode == 0, out.stderr
@@ -125,7 +126,7 @@ def test_a_good_fit_of_the_bundled_bag_recovers_the_papers_values_and_is_identif
         assert lo < PAPER[name] < hi, name  # an honest interval holds the true value
     # Every measured channel responds to the floor (the gate refuses below 20 % of the band).
     assert min(doc["coherence"].values()) > 0.2
-    assert RollParams.load_yaml(fitted).K_n_per_m == pytest.approx(doc["K"])
+    assert load_params(fitted).K_n_per_m == pytest.approx(doc["K"])
 
 
 def test_all_eight_free_is_not_identifiable_and_gives_no_fake_interval(tmp_path: Path) -> None:

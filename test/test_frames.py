@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from npts_roll.conditioning import ConditioningConfig
-from npts_roll.pipeline import COL_W, Pipeline
+from npts_roll.core.conditioning import ConditioningConfig
+from npts_roll.core.pipeline import COL_W, Pipeline
 
 G = 9.81
 A = 1.5  # a vehicle acceleration [m/s^2]

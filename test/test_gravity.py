@@ -19,12 +19,12 @@ import pytest
 from numpy.testing import assert_allclose
 
 from npts_roll import gravity
-from npts_roll.bags import open_bag, read_imu, write_bag
-from npts_roll.cdr import ImuBatch, encode_imu_batch
-from npts_roll.conditioning import ConditioningConfig
-from npts_roll.errors import ParameterError
-from npts_roll.frames import rotation_rpy
-from npts_roll.pipeline import COL_W, Pipeline
+from npts_roll.core.conditioning import ConditioningConfig
+from npts_roll.core.errors import ParameterError
+from npts_roll.core.frames import rotation_rpy
+from npts_roll.core.pipeline import COL_W, Pipeline
+from npts_roll.io.bags import open_bag, read_imu, write_bag
+from npts_roll.io.cdr import ImuBatch, encode_imu_batch
 
 REPO = Path(__file__).resolve().parents[1]
 HUSKY = REPO / "test" / "data" / "real" / "test1.bag"
@@ -215,7 +215,7 @@ def test_offline_replay_warns_once_on_stderr_and_writes_the_check(tmp_path: Path
         sink.add_topic("/floor/imu", "sensor_msgs/msg/Imu")
         sink.write_raw_batch("/floor/imu", stamps, encode_imu_batch(batch))
     out = tmp_path / "out"
-    proc = subprocess.run([sys.executable, "-m", "npts_roll.cli", "replay", str(tmp_path / "side"), "--offline",
+    proc = subprocess.run([sys.executable, "-m", "npts_roll.cli.main", "replay", str(tmp_path / "side"), "--offline",
                            "--out", str(out), "--no-plot", "--no-predictions"],
                           capture_output=True, text=True, timeout=300, cwd=REPO)
     assert proc.returncode == 0, proc.stderr
@@ -234,7 +234,7 @@ def test_offline_replay_warns_once_on_stderr_and_writes_the_check(tmp_path: Path
 def test_the_husky_replay_says_it_once_on_stderr(tmp_path: Path) -> None:
     """The real bag through the CLI with the defaults: the warning is said once, whatever comes
     after it (a 30 Hz record may still be refused for ISO 2631-1 elsewhere in the replay)."""
-    proc = subprocess.run([sys.executable, "-m", "npts_roll.cli", "replay", str(HUSKY), "--offline",
+    proc = subprocess.run([sys.executable, "-m", "npts_roll.cli.main", "replay", str(HUSKY), "--offline",
                            "--out", str(tmp_path / "out"), "--no-plot", "--no-predictions"],
                           capture_output=True, text=True, timeout=300, cwd=REPO)
     lines = [line for line in proc.stderr.splitlines() if "gravity is on" in line]

@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from npts_roll.errors import ParameterError
-from npts_roll.iso2631 import (
+from npts_roll.analysis.iso2631 import (
     BAND_LIMIT_FRACTION,
     HGCZ_VDV_LOWER_M_S175,
     HGCZ_VDV_UPPER_M_S175,
@@ -24,6 +23,7 @@ from npts_roll.iso2631 import (
     hgcz_bounds_m_s2,
     magnitude,
 )
+from npts_roll.core.errors import ParameterError
 
 EIGHT_HOURS_S = 8 * 3600.0
 

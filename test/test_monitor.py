@@ -14,8 +14,8 @@ import pytest
 from test_node import FS_HZ, PSD_ARGS, START_TIMEOUT_S, T0_NS, Harness, NodeProcess, node_command, samples
 
 from npts_roll import topics
-from npts_roll.errors import ParameterError
-from npts_roll.monitor import MonitorView
+from npts_roll.core.errors import ParameterError
+from npts_roll.ros.monitor import MonitorView
 
 BIN = Path(sys.executable).parent
 
@@ -47,7 +47,7 @@ def test_malformed_psd_layouts_are_refused(dims: list[tuple[str, int, int]], dat
 def test_metric_names_cover_every_exposure_field_and_enums_decode() -> None:
     from dataclasses import fields
 
-    from npts_roll.iso2631 import ExposureMetrics
+    from npts_roll.analysis.iso2631 import ExposureMetrics
 
     names = topics.metrics_names()
     published = {f for f, _, _ in topics.metric_fields()}

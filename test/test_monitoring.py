@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from npts_roll.conditioning import ConditioningConfig
-from npts_roll.imu_sim import floor_imu
-from npts_roll.monitoring import Monitor
-from npts_roll.pipeline import Pipeline
-from npts_roll.spectra import WelchConfig, welch
+from npts_roll.analysis.monitoring import Monitor
+from npts_roll.analysis.spectra import WelchConfig, welch
+from npts_roll.core.conditioning import ConditioningConfig
+from npts_roll.core.pipeline import Pipeline
+from npts_roll.sim.imu_sim import floor_imu
 
 
 def predictions(fs_hz: float = 1000.0, seconds: float = 40.0, gap_at_s: float | None = None):

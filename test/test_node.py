@@ -25,12 +25,13 @@ import yaml
 from numpy.testing import assert_allclose
 
 from npts_roll import topics
-from npts_roll.conditioning import ConditioningConfig
-from npts_roll.imu_sim import floor_imu
-from npts_roll.monitoring import Monitor
-from npts_roll.params import RollParams
-from npts_roll.pipeline import Pipeline, Predictions
-from npts_roll.roadgen import sines_motion
+from npts_roll.analysis.monitoring import Monitor
+from npts_roll.core.conditioning import ConditioningConfig
+from npts_roll.core.params import RollParams
+from npts_roll.core.pipeline import Pipeline, Predictions
+from npts_roll.sim.imu_sim import floor_imu
+from npts_roll.sim.roadgen import sines_motion
+from npts_roll.tools.settings import load_params, save_params
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -96,7 +97,7 @@ class NodeProcess:
 
 
 def node_command(namespace: str, *params: str, params_files: Sequence[Path] = ()) -> list[str]:
-    cmd = [sys.executable, "-m", "npts_roll.node", "--ros-args", "-r", f"__ns:={namespace}"]
+    cmd = [sys.executable, "-m", "npts_roll.ros.node", "--ros-args", "-r", f"__ns:={namespace}"]
     for path in params_files:
         cmd += ["--params-file", str(path)]
     for p in params:
@@ -402,7 +403,7 @@ def test_spectra_decode_to_their_frequency_axis_units_and_the_offline_values(cli
 
 
 def _welch() -> Any:
-    from npts_roll.spectra import WelchConfig
+    from npts_roll.analysis.spectra import WelchConfig
 
     return WelchConfig(fs_hz=FS_HZ, nperseg=128, noverlap=64, nfft=256, n_segments=8)
 
@@ -554,9 +555,10 @@ def test_a_topic_subscribed_again_is_published_again(client: Client) -> None:
 @pytest.fixture(scope="module")
 def params_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("params") / "custom.yaml"
-    RollParams(K_n_per_m=280000.0, c_ns_per_m=55.0).save_yaml(
-        path, extra={"psd.nperseg": 500, "psd.noverlap": 250, "npts_frame_id": "npts_from_file",
-                     "conditioning.highpass_hz": 0.1})
+    save_params(
+        RollParams(K_n_per_m=280000.0, c_ns_per_m=55.0), path,
+        extra={"psd.nperseg": 500, "psd.noverlap": 250, "npts_frame_id": "npts_from_file",
+               "conditioning.highpass_hz": 0.1})
     return path
 
 
@@ -616,7 +618,7 @@ BAD_FILES = {
 }
 #: How the node is started: python -m, the console script ros2 run executes, and the CLI verb.
 ENTRY_POINTS = {
-    "module": lambda f: [sys.executable, "-m", "npts_roll.node", "--ros-args", "--params-file", str(f)],
+    "module": lambda f: [sys.executable, "-m", "npts_roll.ros.node", "--ros-args", "--params-file", str(f)],
     "ros2 run": lambda f: [str(BIN / "roll_node"), "--ros-args", "--params-file", str(f)],
     "npts-roll node": lambda f: [str(BIN / "npts-roll"), "node", "--params-file", str(f)],
     "npts-roll node --ros-args": lambda f: [str(BIN / "npts-roll"), "node", "--ros-args", "--params-file", str(f)],
@@ -695,13 +697,13 @@ def test_a_good_params_file_is_in_effect_with_integers_and_nested_keys(harness: 
 
 
 def test_shipped_config_lists_every_parameter_with_its_default() -> None:
-    from npts_roll.node import parameter_specs
+    from npts_roll.ros.node import parameter_specs
 
     doc = yaml.safe_load((REPO / "config" / "npts_roll.yaml").read_text())
     values = doc[topics.NODE_NAME]["ros__parameters"]
     specs = {s.name: s.default for s in parameter_specs()}
     assert values == specs
-    assert RollParams.load_yaml(REPO / "config" / "npts_roll.yaml") == RollParams()
+    assert load_params(REPO / "config" / "npts_roll.yaml") == RollParams()
 
 
 def test_late_samples_are_dropped_and_counted_but_a_pause_is_not_lag(harness: Harness) -> None:
@@ -711,7 +713,7 @@ def test_late_samples_are_dropped_and_counted_but_a_pause_is_not_lag(harness: Ha
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import Imu
 
-    from npts_roll.node import RollNode
+    from npts_roll.ros.node import RollNode
 
     node = RollNode(context=harness.context, namespace="/t_lag",
                     parameter_overrides=[Parameter("max_lag_s", value=0.02)])
@@ -743,7 +745,7 @@ def test_a_failing_sample_is_counted_and_the_imu_thread_goes_on(harness: Harness
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Imu
 
-    from npts_roll.node import RollNode
+    from npts_roll.ros.node import RollNode
 
     node = RollNode(context=harness.context, namespace="/t_fail",
                     parameter_overrides=[Parameter("imu_qos_reliability", value="reliable")])
@@ -784,7 +786,7 @@ def test_samples_missing_between_stamps_are_counted_through_stamp_jitter(harness
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import Imu
 
-    from npts_roll.node import RollNode
+    from npts_roll.ros.node import RollNode
 
     node = RollNode(context=harness.context, namespace="/t_missed")
     try:
@@ -822,7 +824,7 @@ def test_at_50_hz_the_metrics_carry_their_band_limit_and_the_log_says_so_once(
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import Imu
 
-    from npts_roll.node import RollNode
+    from npts_roll.ros.node import RollNode
 
     n = 1500  # 30 s at 50 Hz, heave 4 Hz
     stamps = T0_NS + np.arange(n, dtype=np.int64) * 20_000_000
@@ -887,7 +889,7 @@ def test_a_negative_stamp_over_dds_is_counted_and_a_heave_sine_keeps_its_sign(ha
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Imu
 
-    from npts_roll.node import RollNode
+    from npts_roll.ros.node import RollNode
 
     node = RollNode(context=harness.context, namespace="/t_sign",
                     parameter_overrides=[Parameter("imu_qos_reliability", value="reliable"),
@@ -1046,7 +1048,7 @@ def test_conditioning_level_auto_levels_the_live_input_after_its_window(harness:
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import Imu
 
-    from npts_roll.node import RollNode
+    from npts_roll.ros.node import RollNode
 
     node = RollNode(context=harness.context, namespace="/t_level",
                     parameter_overrides=[Parameter("conditioning.level", value="auto"),

@@ -5,8 +5,9 @@ import math
 import pytest
 import yaml
 
-from npts_roll.errors import ParameterError
-from npts_roll.params import RollParams
+from npts_roll.core.errors import ParameterError
+from npts_roll.core.params import RollParams
+from npts_roll.tools.settings import load_params, save_params
 
 
 def test_defaults_are_the_papers_values() -> None:
@@ -38,37 +39,37 @@ def test_invalid_values_are_refused_with_the_reason(change: dict[str, object], f
 def test_yaml_round_trip_through_the_node_layout(tmp_path) -> None:
     p = RollParams(K_n_per_m=250000.0, c_ns_per_m=75.0)
     path = tmp_path / "p.yaml"
-    p.save_yaml(path, extra={"dt_s": 0.0005})
+    save_params(p, path, extra={"dt_s": 0.0005})
     doc = yaml.safe_load(path.read_text())
     assert doc["/**/roll_node"]["ros__parameters"]["model.K_n_per_m"] == 250000.0
     assert doc["/**/roll_node"]["ros__parameters"]["dt_s"] == 0.0005
-    assert RollParams.load_yaml(path) == p
+    assert load_params(path) == p
 
 
 def test_flat_and_nested_yaml_are_accepted(tmp_path) -> None:
     flat = tmp_path / "flat.yaml"
     flat.write_text("K_n_per_m: 300000\nC_ns_per_m: 1500\n")
-    assert RollParams.load_yaml(flat).K_n_per_m == 300000.0
+    assert load_params(flat).K_n_per_m == 300000.0
     nested = tmp_path / "nested.yaml"
     nested.write_text("/**:\n  ros__parameters:\n    model:\n      k_n_per_m: 9000.0\n    dt_s: 0.001\n")
-    assert RollParams.load_yaml(nested).k_n_per_m == 9000.0
+    assert load_params(nested).k_n_per_m == 9000.0
 
 
 def test_bad_yaml_files_give_clear_errors(tmp_path) -> None:
     with pytest.raises(ParameterError, match="no such parameters file"):
-        RollParams.load_yaml(tmp_path / "missing.yaml")
+        load_params(tmp_path / "missing.yaml")
     bad = tmp_path / "bad.yaml"
     bad.write_text("K_n_per_m: -3\n")
     with pytest.raises(ParameterError, match=r"bad.yaml: K_n_per_m must be > 0"):
-        RollParams.load_yaml(bad)
+        load_params(bad)
     unknown = tmp_path / "unknown.yaml"
     unknown.write_text("roll_node:\n  ros__parameters:\n    model.stiffness: 3\n")
     # Refused, not ignored: the node would start on the default stiffness.
     with pytest.raises(ParameterError, match=r"unknown.yaml: model.stiffness is not a parameter of roll_node"):
-        RollParams.load_yaml(unknown)
+        load_params(unknown)
     # Keys of the node that are not model parameters are known, and checked: taken here.
     node_keys = tmp_path / "node.yaml"
     node_keys.write_text("roll_node:\n  ros__parameters:\n    dt_s: 0.0005\n    model.K_n_per_m: 300000\n")
-    assert RollParams.load_yaml(node_keys) == RollParams(K_n_per_m=300000.0)
+    assert load_params(node_keys) == RollParams(K_n_per_m=300000.0)
     with pytest.raises(ParameterError, match="unknown model parameter"):
         RollParams.from_mapping({"model.stiffness": 3})

@@ -5,13 +5,13 @@ import pytest
 from numpy.testing import assert_allclose
 
 from npts_roll import model
-from npts_roll.conditioning import ConditioningConfig
-from npts_roll.errors import ParameterError
-from npts_roll.imu_sim import ImuNoise, floor_imu
-from npts_roll.integrate import simulate
-from npts_roll.params import RollParams
-from npts_roll.pipeline import Pipeline
-from npts_roll.roadgen import sines_motion
+from npts_roll.core.conditioning import ConditioningConfig
+from npts_roll.core.errors import ParameterError
+from npts_roll.core.integrate import simulate
+from npts_roll.core.params import RollParams
+from npts_roll.core.pipeline import Pipeline
+from npts_roll.sim.imu_sim import ImuNoise, floor_imu
+from npts_roll.sim.roadgen import sines_motion
 
 P = RollParams()
 T0_NS = 1_700_000_000_000_000_000
@@ -153,7 +153,7 @@ def test_orientation_gives_the_floor_roll_when_enabled() -> None:
     cfg = ConditioningConfig(use_orientation=True, mount_yaw_rad=0.4)
     acc, gyro = floor_imu(np.zeros(t.size), np.zeros(t.size), theta, thetad, cfg)
     # Sensor orientation in the z-up world: vehicle roll theta, then the mounting yaw.
-    from npts_roll.frames import rotation_rpy
+    from npts_roll.core.frames import rotation_rpy
 
     quats = []
     for th in theta:

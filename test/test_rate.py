@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from npts_roll.errors import ParameterError
-from npts_roll.rate import GAP_PERIODS, estimate_rate_hz
+from npts_roll.core.errors import ParameterError
+from npts_roll.core.rate import GAP_PERIODS, estimate_rate_hz
 
 MS = 1_000_000  # ns
 

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from npts_roll.bags import open_bag, read_imu
+from npts_roll.io.bags import open_bag, read_imu
 
 REPO = Path(__file__).resolve().parents[1]
 HUSKY = REPO / "test" / "data" / "real" / "test1.bag"
@@ -35,7 +35,7 @@ HUSKY_MOUNT_DEG = ("90", "0", "-90")
 
 
 def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "npts_roll.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "npts_roll.cli.main", *args], capture_output=True, text=True,
                           timeout=timeout)
 
 
@@ -44,7 +44,7 @@ def _warnings(stderr: str) -> list[str]:
 
 
 def test_the_hand_worked_husky_mounting_maps_sensor_axes_as_its_provenance_says() -> None:
-    from npts_roll.frames import rotation_rpy
+    from npts_roll.core.frames import rotation_rpy
 
     r = rotation_rpy(np.radians(90.0), 0.0, np.radians(-90.0))
     np.testing.assert_allclose(r @ [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], atol=1e-12)  # sensor +y is up
@@ -75,8 +75,8 @@ def test_the_husky_with_its_mounting_passes_and_heave_is_the_sensor_y_axis(tmp_p
     assert summary["settings"]["conditioning.mount_roll_rad"] == pytest.approx(np.pi / 2)
     # The model's floor heave input (predictions.mcap has only the outputs, so recompute it from
     # the pipeline the replay used) follows the sensor's +y axis, the one PROVENANCE.md names up.
-    from npts_roll.conditioning import ConditioningConfig
-    from npts_roll.pipeline import Pipeline
+    from npts_roll.core.conditioning import ConditioningConfig
+    from npts_roll.core.pipeline import Pipeline
 
     with open_bag(HUSKY) as src:
         imu = read_imu(src, "/imu/data").imu
@@ -110,7 +110,7 @@ def _live_gravity(tmp_path: Path, *node_args: str) -> dict[str, str]:
 
     ns = f"/real_{os.getpid()}_{len(node_args)}"
     node = subprocess.Popen(
-        [sys.executable, "-m", "npts_roll.cli", "node", "--ros-args", "-r", f"__ns:={ns}",
+        [sys.executable, "-m", "npts_roll.cli.main", "node", "--ros-args", "-r", f"__ns:={ns}",
          "-p", "imu_qos_reliability:=reliable", *node_args],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
@@ -135,7 +135,7 @@ def _live_gravity(tmp_path: Path, *node_args: str) -> dict[str, str]:
             time.sleep(0.1)
         assert any("ready" in line for line in lines), "".join(lines)
         play = subprocess.Popen(
-            [sys.executable, "-m", "npts_roll.cli", "replay", str(HUSKY), "--rate", "3", "--no-progress",
+            [sys.executable, "-m", "npts_roll.cli.main", "replay", str(HUSKY), "--rate", "3", "--no-progress",
              "--topics", "/imu/data", "--playback-duration", "12", "--remap", f"/imu/data:={ns}/floor/imu"],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         deadline = time.monotonic() + 60

@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from npts_roll.bags import open_bag, read_imu, write_bag
-from npts_roll.cdr import encode_imu_batch
-from npts_roll.makebag import BagSpec, make_bag
-from npts_roll.params import RollParams
-from npts_roll.pipeline import Pipeline
-from npts_roll.replay import offline
+from npts_roll.core.params import RollParams
+from npts_roll.core.pipeline import Pipeline
+from npts_roll.io.bags import open_bag, read_imu, write_bag
+from npts_roll.io.cdr import encode_imu_batch
+from npts_roll.tools.makebag import BagSpec, make_bag
+from npts_roll.tools.replay import offline
 
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED = REPO / "bags" / "arterial_small"
@@ -21,7 +21,7 @@ SHARED = REPO / "test" / "data" / "rosbag2-interop"
 
 
 def cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "npts_roll.cli", *args], capture_output=True, text=True, timeout=300)
+    return subprocess.run([sys.executable, "-m", "npts_roll.cli.main", *args], capture_output=True, text=True, timeout=300)
 
 
 def test_offline_replay_of_the_bundled_bag_writes_everything_and_loses_nothing(tmp_path: Path) -> None:
@@ -259,7 +259,7 @@ def test_progress_shows_on_a_terminal_and_stays_quiet_in_a_pipe(tmp_path: Path) 
 
     master, slave = pty.openpty()
     try:
-        proc = subprocess.run([sys.executable, "-m", "npts_roll.cli", "replay", str(BUNDLED), "--offline", "--out",
+        proc = subprocess.run([sys.executable, "-m", "npts_roll.cli.main", "replay", str(BUNDLED), "--offline", "--out",
                                str(tmp_path / "tty"), "--no-plot", "--no-predictions"],
                               stdout=subprocess.PIPE, stderr=slave, text=True, timeout=300)
         os.close(slave)

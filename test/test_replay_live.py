@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from npts_roll.bags import open_bag, read_imu, write_bag
-from npts_roll.cdr import ImuBatch, decode_message, encode_imu_batch
-from npts_roll.replay import offline
+from npts_roll.io.bags import open_bag, read_imu, write_bag
+from npts_roll.io.cdr import ImuBatch, decode_message, encode_imu_batch
+from npts_roll.tools.replay import offline
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -35,7 +35,7 @@ def short_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def read_accels(bag: Path, topic: str) -> dict[int, np.ndarray]:
-    from npts_roll.bags import iter_raw
+    from npts_roll.io.bags import iter_raw
 
     out = {}
     with open_bag(bag) as src:
@@ -50,7 +50,7 @@ def read_accels(bag: Path, topic: str) -> dict[int, np.ndarray]:
 def test_live_replay_through_the_node_records_what_offline_computes(short_bag: Path, tmp_path: Path) -> None:
     ns = f"/live_{os.getpid()}"
     node = subprocess.Popen(
-        [sys.executable, "-m", "npts_roll.cli", "node", "--ros-args", "-r", f"__ns:={ns}",
+        [sys.executable, "-m", "npts_roll.cli.main", "node", "--ros-args", "-r", f"__ns:={ns}",
          "-p", "imu_qos_reliability:=reliable", "-p", "imu_qos_depth:=5000", "-p", "output_qos_depth:=5000"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
@@ -62,7 +62,7 @@ def test_live_replay_through_the_node_records_what_offline_computes(short_bag: P
         assert any("ready" in line for line in lines), "".join(lines)
         recorded = tmp_path / "recorded"
         play = subprocess.run(
-            [sys.executable, "-m", "npts_roll.cli", "replay", str(short_bag), "--rate", "1.0", "--no-progress",
+            [sys.executable, "-m", "npts_roll.cli.main", "replay", str(short_bag), "--rate", "1.0", "--no-progress",
              "--remap", f"/floor/imu:={ns}/floor/imu", "--record", str(recorded), "--namespace", ns,
              "--wait-subscribers", "20"],
             capture_output=True, text=True, timeout=180)
@@ -105,7 +105,7 @@ def _finish(sub: subprocess.Popen[str]) -> dict[str, object]:
 
 
 def _play(*args: str, timeout: float = 180, wait_s: float = 20) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "npts_roll.cli", "replay", *args, "--no-progress",
+    return subprocess.run([sys.executable, "-m", "npts_roll.cli.main", "replay", *args, "--no-progress",
                            "--wait-subscribers", str(wait_s)], capture_output=True, text=True, timeout=timeout)
 
 
@@ -148,7 +148,7 @@ def test_live_replay_says_what_a_stopped_subscriber_may_not_have_acknowledged(tm
         sink.write_raw_batch(topic, imu.stamp_ns, encode_imu_batch(imu))
     sub = _start_subscriber(topic, "sensor_msgs/msg/Imu", n)
     try:
-        play = subprocess.Popen([sys.executable, "-m", "npts_roll.cli", "replay", str(bag), "--rate", "1.0",
+        play = subprocess.Popen([sys.executable, "-m", "npts_roll.cli.main", "replay", str(bag), "--rate", "1.0",
                                  "--no-progress", "--wait-subscribers", "20", "--ack-timeout", "1.5"],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         assert sub.stdout is not None
@@ -214,7 +214,7 @@ def test_live_replay_publishes_an_imu_nested_in_a_vendor_message_as_sensor_msgs_
 
 
 def test_progress_line_counts_percent_bag_time_and_time_left_by_hand() -> None:
-    from npts_roll.player import Progress
+    from npts_roll.ros.player import Progress
 
     bar = Progress(100, 0, 10_000_000_000, 2.0)
     assert bar.due(0.0)
@@ -239,7 +239,7 @@ def test_live_progress_counts_only_the_played_topic_and_moves_twice_a_second(tmp
         sink.write_raw_batch("/imu/data", imu.stamp_ns, encode_imu_batch(imu))
         sink.write_raw_batch("/busy", fast.stamp_ns, encode_imu_batch(fast))
     master, slave = pty.openpty()
-    play = subprocess.Popen([sys.executable, "-m", "npts_roll.cli", "replay", str(bag), "--topics", "/imu/data",
+    play = subprocess.Popen([sys.executable, "-m", "npts_roll.cli.main", "replay", str(bag), "--topics", "/imu/data",
                              "--wait-subscribers", "0", "--remap", f"/imu/data:=/progress_{os.getpid()}/imu"],
                             stdout=subprocess.PIPE, stderr=slave, text=True)
     os.close(slave)
@@ -272,7 +272,7 @@ REAL = REPO / "test" / "data" / "real"
 
 def test_live_replay_of_the_real_jackal_bag_publishes_every_message_of_its_window(tmp_path: Path) -> None:
     """ROS 1 messages (Imu and nav_msgs/Odometry) converted and checked; none refused, none lost."""
-    from npts_roll.bags import iter_raw
+    from npts_roll.io.bags import iter_raw
 
     with open_bag(REAL / "test2.bag") as src:
         start = src.start_ns
@@ -290,7 +290,7 @@ def test_live_replay_of_the_real_jackal_bag_publishes_every_message_of_its_windo
 def test_live_replay_of_a_csv_says_how_to_make_it_a_bag(tmp_path: Path) -> None:
     path = tmp_path / "rec.csv"
     path.write_text("t,ax,ay,az\n0,0,0,9.81\n")
-    run = subprocess.run([sys.executable, "-m", "npts_roll.cli", "replay", str(path)],
+    run = subprocess.run([sys.executable, "-m", "npts_roll.cli.main", "replay", str(path)],
                          capture_output=True, text=True, timeout=120)
     assert run.returncode == 2 and run.stderr.count("\n") == 1
     assert f"make-bag --from-csv {path} OUT" in run.stderr
@@ -305,7 +305,7 @@ def test_live_replay_of_a_vendor_topic_names_the_nested_imu_to_play(tmp_path: Pa
     with write_bag(bag, storage="sqlite3") as sink:
         sink.add_topic("/vendor/imu", "vendor_msgs/msg/ImuStamped", typestore=store)
         sink.write_raw("/vendor/imu", 1_700_000_000_000_000_000, b"\x00\x01\x00\x00" + bytes(400))  # refused before reading
-    run = subprocess.run([sys.executable, "-m", "npts_roll.cli", "replay", str(bag), "--wait-subscribers", "0"],
+    run = subprocess.run([sys.executable, "-m", "npts_roll.cli.main", "replay", str(bag), "--wait-subscribers", "0"],
                          capture_output=True, text=True, timeout=120)
     assert run.returncode == 2 and run.stderr.count("\n") == 1, run.stderr
     assert "vendor_msgs/msg/ImuStamped is not installed" in run.stderr
@@ -327,7 +327,7 @@ def test_an_interrupted_live_replay_closes_its_recording_and_says_what_it_publis
         sink.write_raw_batch(topic, imu.stamp_ns, encode_imu_batch(imu))
     sub = _start_subscriber(topic, "sensor_msgs/msg/Imu", n, idle_s=3.0)
     recorded = tmp_path / "recorded"
-    play = subprocess.Popen([sys.executable, "-m", "npts_roll.cli", "replay", str(bag), "--no-progress",
+    play = subprocess.Popen([sys.executable, "-m", "npts_roll.cli.main", "replay", str(bag), "--no-progress",
                              "--wait-subscribers", "20", "--record", str(recorded), "--namespace", f"/nobody_{os.getpid()}"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

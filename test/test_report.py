@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from npts_roll.report import metrics_text, plot_report
-from npts_roll.spectra import Spectrum
+from npts_roll.analysis.spectra import Spectrum
+from npts_roll.tools.report import metrics_text, plot_report
 
 
 def _metrics(a_w: float, zone: str, weighting: str) -> dict[str, object]:

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from npts_roll.cdr import ImuBatch
-from npts_roll.errors import ParameterError
-from npts_roll.resample import resample_imu
+from npts_roll.core.errors import ParameterError
+from npts_roll.io.cdr import ImuBatch
+from npts_roll.io.resample import resample_imu
 
 G = 9.80665
 

@@ -1,4 +1,4 @@
-"""Tests of the synthetic road and floor-motion generator (npts_roll.roadgen)."""
+"""Tests of the synthetic road and floor-motion generator (npts_roll.sim.roadgen)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from numpy.testing import assert_allclose, assert_array_equal
 from scipy import signal
 
 from npts_roll import roadgen as rg
-from npts_roll.errors import ParameterError
+from npts_roll.core.errors import ParameterError
 
 # A 13.1 km drive sampled every 0.05 m: 2^18 samples, enough Welch segments that per-bin PSD
 # scatter is ~9 % (see _welch_relative_std) while generation stays ~0.1 s.

@@ -15,17 +15,18 @@ import numpy as np
 import pytest
 import yaml
 
-from npts_roll.bags import iter_raw, open_bag, read_imu, write_bag
-from npts_roll.cdr import encode_imu_batch
-from npts_roll.errors import ParameterError
-from npts_roll.makebag import BagSpec, make_bag
-from npts_roll.params import RollParams
-from npts_roll.replay import offline
-from npts_roll.settings import (
+from npts_roll.core.errors import ParameterError
+from npts_roll.core.params import RollParams
+from npts_roll.io.bags import iter_raw, open_bag, read_imu, write_bag
+from npts_roll.io.cdr import encode_imu_batch
+from npts_roll.tools.makebag import BagSpec, make_bag
+from npts_roll.tools.replay import offline
+from npts_roll.tools.settings import (
     Settings,
     _matches_node,
     field_docs,
     flat_values,
+    load_params,
     load_settings,
     load_values,
     parameter_specs,
@@ -36,7 +37,7 @@ CONFIG = REPO / "config" / "npts_roll.yaml"
 
 
 def cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "npts_roll.cli", *args], capture_output=True, text=True, timeout=300)
+    return subprocess.run([sys.executable, "-m", "npts_roll.cli.main", *args], capture_output=True, text=True, timeout=300)
 
 
 def write(path: Path, text: str | bytes) -> Path:
@@ -169,9 +170,9 @@ def test_missing_file_and_directory_are_named(tmp_path: Path) -> None:
         load_settings(tmp_path)
 
 
-def test_rollparams_load_yaml_is_the_same_strict_loader(tmp_path: Path) -> None:
+def test_load_params_is_the_same_strict_loader(tmp_path: Path) -> None:
     with pytest.raises(ParameterError, match=re.escape("did you mean model.K_n_per_m")):
-        RollParams.load_yaml(write(tmp_path / "p.yaml", NODE + "    model.K_n_per_mm: 3.0\n"))
+        load_params(write(tmp_path / "p.yaml", NODE + "    model.K_n_per_mm: 3.0\n"))
 
 
 # --- node keys -----------------------------------------------------------------------------------
@@ -342,7 +343,7 @@ def test_summary_settings_are_a_params_file_that_reproduces_the_run(tmp_path: Pa
 
 
 def test_offline_keeps_its_part_keywords_over_settings(tmp_path: Path, bags: dict[str, Path]) -> None:
-    from npts_roll.conditioning import ConditioningConfig
+    from npts_roll.core.conditioning import ConditioningConfig
 
     base = Settings.from_values({"conditioning.sensor_frame": "frd", "dt_s": 0.0005})
     summary = offline(bags["upright"], tmp_path / "o", settings=base, conditioning=ConditioningConfig(highpass_hz=0.2),
@@ -434,8 +435,8 @@ def test_live_replay_honours_ros_args_remapping(tmp_path: Path, bags: dict[str, 
 
 
 def test_fit_reads_the_floor_imu_with_the_files_mounting(tmp_path: Path) -> None:
-    from npts_roll.fit import fit_bag
-    from npts_roll.identify import FitConfig
+    from npts_roll.analysis.identify import FitConfig
+    from npts_roll.tools.fit import fit_bag
 
     truth = RollParams()
     make_bag(tmp_path / "upright", BagSpec(duration_s=40.0, imu_rate_hz=500.0, seed=7), truth, command="test")

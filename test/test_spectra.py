@@ -12,8 +12,8 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy import signal
 
-from npts_roll.errors import ParameterError
-from npts_roll.spectra import RollingWelch, Spectrum, WelchConfig, adapt_welch, segments_in, welch
+from npts_roll.analysis.spectra import RollingWelch, Spectrum, WelchConfig, adapt_welch, segments_in, welch
+from npts_roll.core.errors import ParameterError
 
 FS_HZ = 1000.0
 # Same arithmetic in a different order (running sum vs numpy mean, numpy vs scipy FFT): the

@@ -57,13 +57,14 @@ def test_the_wheel_installs_into_a_fresh_venv_and_runs(wheel: Path, tmp_path: Pa
     # left out by listing the directory itself (addsitedir would run its .pth files).
     deps = Path(sysconfig.get_paths()["purelib"])
     (purelib / "zz_test_deps.pth").write_text(f"{deps}\n")
+    # No PYTHONPATH anywhere below: a checkout on it would count as installed and be imported.
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     subprocess.run(
         [sys.executable, "-m", "pip", "--python", str(py), "install", "--no-deps", "--no-index", str(wheel)],
-        check=True, capture_output=True, text=True, timeout=300,
+        check=True, capture_output=True, text=True, timeout=300, env=env,
     )
     work = tmp_path / "elsewhere"
     work.mkdir()
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     where = subprocess.run([str(py), "-c", "import npts_roll, json; print(json.dumps(npts_roll.__file__))"],
                            check=True, capture_output=True, text=True, cwd=work, env=env)
     assert Path(json.loads(where.stdout)).is_relative_to(purelib), where.stdout

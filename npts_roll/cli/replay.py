@@ -1,0 +1,70 @@
+"""``npts-roll replay``: the command line of :mod:`npts_roll.tools.replay`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from ..core.errors import ParameterError
+from ..io.csvio import add_csv_arguments, csv_options
+from ..tools.replay import offline
+from ..tools.settings import add_settings_shortcuts, settings_from, settings_overrides
+
+
+def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("bag", help="rosbag2 directory or file (sqlite3 .db3, .mcap), ROS 1 .bag, or (offline) a .csv recording")
+    parser.add_argument("--topic", help="floor IMU topic, or a message path to an Imu inside another message "
+                        "(/imu.imu); default: the only Imu topic, /floor/imu, or the only nested Imu")
+    parser.add_argument("--offline", action="store_true", help="run in-process as fast as possible, no ROS")
+    parser.add_argument("--out", metavar="DIR", help="offline: output directory (default out/<bag name>)")
+    parser.add_argument("--params", metavar="FILE",
+                        help="offline: the node's parameters file (roll_node: ros__parameters: ...) or a flat "
+                        "mapping of the same names, applied as the node applies it (default: its defaults)")
+    add_settings_shortcuts(parser, prefix="offline: ")
+    parser.add_argument("--dt", type=float, default=None, metavar="S",
+                        help="offline: largest integrator step, overrides dt_s of --params (default 0.001)")
+    parser.add_argument("--no-predictions", action="store_true", help="offline: skip writing predictions.mcap")
+    parser.add_argument("--no-plot", action="store_true", help="offline: skip report.png")
+    add_csv_arguments(parser)
+    parser.add_argument("--resample", type=float, metavar="HZ",
+                        help="offline: resample the floor IMU onto a uniform HZ grid first (scipy resample_poly; "
+                        "gaps stay gaps)")
+    from ..ros.player import add_live_arguments
+
+    add_live_arguments(parser)
+    parser.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
+                        help="live: everything after it goes to rclpy (-r /imu:=/floor/imu remaps a topic)")
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    overrides = settings_overrides(args)
+    if not args.offline:
+        given = [opt for opt, value in (("--params", args.params), ("--dt", args.dt),
+                                        ("--sensor-frame", args.sensor_frame),
+                                        ("--mount-rpy-deg", args.mount_rpy_deg)) if value is not None]
+        if given:
+            raise ParameterError(f"{given[0]} applies with --offline; live, the running roll_node takes its "
+                                 "settings from its own --params-file")
+        from ..ros.player import run_live
+
+        return run_live(args)
+    if args.ros_args:
+        raise ParameterError("--ros-args applies to live playback; offline, use --params and the shortcuts")
+    out = Path(args.out) if args.out else Path("out") / Path(args.bag).name
+    settings = settings_from(args.params, overrides)
+    summary = offline(args.bag, out, topic=args.topic, settings=settings,
+                      write_mcap=not args.no_predictions, plot=not args.no_plot, resample_hz=args.resample,
+                      csv=csv_options(args))
+    short = {k: summary[k] for k in ("topic", "messages_read", "answered", "rejected", "resets", "outputs_written",
+                                     "psd_peak_hz", "real_time_factor")}
+    vert = summary["iso2631"]["patient_vertical"] or {}  # type: ignore[index]
+    short["patient_vertical_a_w_rms_m_s2"] = vert.get("a_w_rms_m_s2")
+    short["patient_vertical_vdv_m_s175"] = vert.get("vdv_m_s175")
+    short["band_limit_hz"] = summary["band_limit_hz"]
+    short["not_measured"] = summary["measured_channels"]["outputs_not_measured"]  # type: ignore[index]
+    print(json.dumps(short, indent=2, default=float))
+    labels = {"report.png": "report", "summary.json": "summary", "predictions.mcap": "predictions", "psd.csv": "psd"}
+    written = [f for f in ("report.png", "summary.json", "psd.csv", "predictions.mcap") if f in summary["files"]]  # type: ignore[operator]
+    print("  ".join(f"{labels[f]}: {out / f}" for f in written))
+    return 0

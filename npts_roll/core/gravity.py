@@ -1,0 +1,284 @@
+"""Where gravity is: the mounting check, its suggested fix, and levelling (no ROS, no state).
+
+An IMU reports specific force: at rest it reads +g on the axis that points up (REP-145). After
+the configured mounting (:func:`npts_roll.core.conditioning.sensor_to_sae`) that axis must be the
+vehicle's up (FLU +z). When it is not, the model is driven with gravity on the wrong axis and
+every prediction is wrong without a word; :func:`check` measures the angle, names the sensor axis
+that carries gravity and the ``conditioning.mount_*`` setting that puts it right.
+
+Gravity fixes two of the three mounting angles. Which horizontal sensor axis points forward
+(the yaw) is not in it; :func:`forward_from_turns` infers it from a record when the vehicle
+turns while driving forward (the centripetal acceleration v r points to the left of a vehicle
+turning left, REP-103 signs), otherwise the suggestion says that yaw is unknown.
+
+Frames: ``up_sensor`` is in the sensor's own reported axes (FLU or FRD); ``up_vehicle`` is the
+vehicle's FLU frame after the mounting. Angles in rad unless named ``_deg``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .conditioning import LEVEL_MAX_TILT_DEG, ConditioningConfig
+from .frames import FLU_TO_SAE, rotation_rpy
+
+#: Angle between measured and vehicle up beyond which the mounting is reported as wrong [deg].
+#: The same as the largest tilt levelling removes: below it a tilt is levelled, above it the
+#: mounting must be configured.
+MAX_TILT_DEG = LEVEL_MAX_TILT_DEG
+#: A measured up within this of a sensor axis is taken as that axis in a suggestion [deg], so the
+#: suggestion is the round mounting (1.5708) rather than the noise of the record.
+SNAP_DEG = 20.0
+#: Block length of the robust record mean [s]: motion averages out within a block, and the median
+#: over blocks discards those spent braking, cornering or on a slope.
+BLOCK_S = 1.0
+#: Low-pass corner for the turn analysis [Hz]: keeps the manoeuvres, drops the ride vibration.
+TURN_LOWPASS_HZ = 1.0
+#: Least correlation between lateral acceleration and yaw rate to trust the inferred forward axis.
+TURN_MIN_CORR = 0.3
+#: Least yaw-rate standard deviation for the turn analysis [rad/s] (a record that never turns).
+TURN_MIN_RATE_RAD_S = 0.02
+#: Shortest record for the turn analysis [s].
+TURN_MIN_S = 30.0
+
+_AXES = ("x", "y", "z")
+# What a sensor whose FLU-equivalent axis points up looks like, by that axis.
+_POSE = {("z", 1): "upright", ("z", -1): "upside down", ("y", 1): "on its side", ("y", -1): "on its side",
+         ("x", 1): "on its end (x up)", ("x", -1): "on its end (x down)"}
+
+
+def sensor_to_flu(cfg: ConditioningConfig) -> np.ndarray:
+    """The sensor convention alone: identity for FLU, the half turn about x for FRD."""
+    return FLU_TO_SAE.copy() if cfg.sensor_frame == "frd" else np.eye(3)
+
+
+def vehicle_from_sensor(cfg: ConditioningConfig) -> np.ndarray:
+    """FLU vehicle axes from the sensor's reported axes: ``R_mount @ sensor_to_flu``."""
+    return rotation_rpy(cfg.mount_roll_rad, cfg.mount_pitch_rad, cfg.mount_yaw_rad) @ sensor_to_flu(cfg)
+
+
+def level_rpy(up: np.ndarray) -> tuple[float, float]:
+    """Roll and pitch [rad] of the rotation ``Ry(pitch) Rx(roll)`` that turns ``up`` onto +z.
+
+    Roll first brings ``up`` into the x-z plane (atan2(u_y, u_z)), pitch then onto z
+    (atan2(-u_x, |(u_y, u_z)|)); written out in docs/model.md.
+    """
+    ux, uy, uz = (float(v) for v in up)
+    return math.atan2(uy, uz), math.atan2(-ux, math.hypot(uy, uz))
+
+
+def level_matrix(up: np.ndarray) -> np.ndarray:
+    """``Ry(pitch) Rx(roll)`` of :func:`level_rpy`: the levelling rotation, yaw left alone."""
+    roll, pitch = level_rpy(up)
+    return rotation_rpy(roll, pitch, 0.0)
+
+
+def rpy_from_matrix(r: np.ndarray) -> tuple[float, float, float]:
+    """Roll, pitch, yaw [rad] with ``r = Rz(yaw) Ry(pitch) Rx(roll)`` (REP-103 fixed axes).
+
+    At pitch +-90 degrees roll and yaw turn about the same axis; yaw is then taken as 0.
+    """
+    s = -float(r[2, 0])
+    if abs(s) > 1.0 - 1e-9:
+        pitch = math.copysign(math.pi / 2.0, s)
+        # With yaw 0: r[0, 1] = sin(pitch) sin(roll), r[1, 1] = cos(roll).
+        return math.atan2(float(r[0, 1]) * math.copysign(1.0, s), float(r[1, 1])), pitch, 0.0
+    return math.atan2(float(r[2, 1]), float(r[2, 2])), math.asin(s), math.atan2(float(r[1, 0]), float(r[0, 0]))
+
+
+def record_up(stamp_ns: np.ndarray, acc: np.ndarray, *, saturation_m_s2: float = math.inf) -> np.ndarray | None:
+    """Mean specific force of a record in the sensor frame [m/s^2], robust to motion.
+
+    Means over :data:`BLOCK_S` blocks, then the median of each component over the blocks.
+    Samples that are not finite, saturated or stamped before the epoch are left out. None when
+    nothing is usable.
+    """
+    a = np.asarray(acc, dtype=np.float64).reshape(-1, 3)
+    t = np.asarray(stamp_ns, dtype=np.int64).reshape(-1)
+    ok = np.all(np.isfinite(a), axis=1) & np.all(np.abs(a) < saturation_m_s2, axis=1) & (t >= 0)
+    a, t = a[ok], t[ok]
+    if a.shape[0] == 0:
+        return None
+    block = ((t - t.min()) // int(BLOCK_S * 1e9)).astype(np.int64)
+    _, start = np.unique(block, return_index=True)
+    sums = np.add.reduceat(a, start, axis=0)
+    counts = np.diff(np.append(start, a.shape[0]))[:, None]
+    up = np.median(sums / counts, axis=0)
+    return up if float(np.linalg.norm(up)) > 0.0 else None
+
+
+def _axis_of(u: np.ndarray) -> tuple[int, int, float]:
+    """Index, sign and angle [deg] to the sensor axis nearest ``u`` (unit)."""
+    k = int(np.argmax(np.abs(u)))
+    sign = 1 if u[k] >= 0 else -1
+    return k, sign, math.degrees(math.acos(min(1.0, abs(float(u[k])))))
+
+
+def forward_from_turns(
+    stamp_ns: np.ndarray, acc: np.ndarray, gyro: np.ndarray, cfg: ConditioningConfig, up_sensor: np.ndarray
+) -> np.ndarray | None:
+    """The sensor axis pointing forward (a signed unit vector in the sensor's axes), or None.
+
+    A ground vehicle driving forward through a turn at yaw rate r feels a centripetal
+    acceleration v r toward the inside: to its left when r > 0 (REP-103, z up). So the
+    horizontal direction of the specific force that follows the yaw rate is left, and forward is
+    left x up. Trusted only when the record turns, the correlation is clear and the result lies
+    near a sensor axis; a vehicle that mostly reverses would invert it (docs/model.md).
+    """
+    from scipy.signal import butter, sosfiltfilt  # the core import stays light without it
+
+    t = np.asarray(stamp_ns, dtype=np.int64).reshape(-1)
+    a = np.asarray(acc, dtype=np.float64).reshape(-1, 3)
+    w = np.asarray(gyro, dtype=np.float64).reshape(-1, 3)
+    ok = np.all(np.isfinite(a), axis=1) & np.all(np.isfinite(w), axis=1) & (t >= 0)
+    t, a, w = t[ok], a[ok], w[ok]
+    if t.shape[0] < 16 or (t.max() - t.min()) * 1e-9 < TURN_MIN_S:
+        return None
+    steps = np.diff(t)
+    steps = steps[steps > 0]
+    if steps.size == 0:
+        return None
+    fs_hz = 1e9 / float(np.median(steps))
+    if fs_hz < 4.0 * TURN_LOWPASS_HZ:
+        return None
+    s = sensor_to_flu(cfg)
+    up = s @ (np.asarray(up_sensor, dtype=np.float64) / np.linalg.norm(up_sensor))
+    a_f = a @ s.T
+    rate = (w @ s.T) @ up
+    horiz = a_f - np.outer(a_f @ up, up)
+    sos = butter(2, TURN_LOWPASS_HZ, fs=fs_hz, output="sos")
+    rate = sosfiltfilt(sos, rate - rate.mean())
+    horiz = sosfiltfilt(sos, horiz - horiz.mean(axis=0), axis=0)
+    if float(np.std(rate)) < TURN_MIN_RATE_RAD_S:
+        return None
+    coef = horiz.T @ rate / float(rate @ rate)  # m/s per rad/s along each axis: the speed, leftward
+    norm = float(np.linalg.norm(coef))
+    if norm == 0.0:
+        return None
+    left = coef / norm
+    along = horiz @ left
+    if float(np.std(along)) == 0.0 or float(np.corrcoef(along, rate)[0, 1]) < TURN_MIN_CORR:
+        return None
+    forward_flu = np.cross(left, up)
+    k, sign, off_deg = _axis_of(s.T @ forward_flu)
+    if off_deg > SNAP_DEG:
+        return None
+    out = np.zeros(3)
+    out[k] = sign
+    return out
+
+
+@dataclass(frozen=True)
+class GravityCheck:
+    """Where gravity was measured, and what to set when the mounting looks wrong."""
+
+    #: Measured up (specific force direction) in the sensor's reported axes, unit vector.
+    up_sensor: tuple[float, float, float]
+    #: The same direction in the vehicle's FLU axes after the configured mounting.
+    up_vehicle: tuple[float, float, float]
+    #: Angle between measured up and vehicle up [deg].
+    angle_from_up_deg: float
+    #: Within :data:`MAX_TILT_DEG`.
+    ok: bool
+    #: The sensor axis nearest to up, e.g. "+y".
+    sensor_axis: str
+    #: Magnitude of the mean specific force [m/s^2] (about g when the record is long enough).
+    magnitude_m_s2: float
+    #: One line for a user: the finding and, when not ok, the settings to try.
+    message: str
+    #: The conditioning.mount_* values that would put gravity on vehicle up (None when ok).
+    suggestion: dict[str, float] | None = field(default=None)
+    #: Whether the suggestion's yaw is known (from the turns), not just kept.
+    yaw_known: bool = False
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "up_sensor": list(self.up_sensor),
+            "up_vehicle": list(self.up_vehicle),
+            "angle_from_up_deg": self.angle_from_up_deg,
+            "ok": self.ok,
+            "sensor_axis": self.sensor_axis,
+            "magnitude_m_s2": self.magnitude_m_s2,
+            "message": self.message,
+            "suggestion": self.suggestion,
+            "yaw_known": self.yaw_known,
+        }
+
+
+def _suggest(up_sensor: np.ndarray, cfg: ConditioningConfig, forward_sensor: np.ndarray | None) -> dict[str, float]:
+    """Mounting angles that put ``up_sensor`` on vehicle up (and ``forward_sensor`` forward)."""
+    s = sensor_to_flu(cfg)
+    up = s @ up_sensor
+    k, sign, off_deg = _axis_of(up)
+    if off_deg <= SNAP_DEG:
+        up = np.zeros(3)
+        up[k] = sign
+    if forward_sensor is not None:
+        fwd = s @ forward_sensor
+        fwd = fwd - (fwd @ up) * up
+        fwd /= np.linalg.norm(fwd)
+        # Rows: where forward, left and up of the vehicle lie in the sensor axes.
+        roll, pitch, yaw = rpy_from_matrix(np.vstack([fwd, np.cross(up, fwd), up]))
+    else:
+        roll, pitch = level_rpy(up)
+        yaw = cfg.mount_yaw_rad  # not in gravity: the configured one is kept
+    # + 0.0: no "-0" in a suggestion a user copies.
+    return {"mount_roll_rad": round(roll, 4) + 0.0, "mount_pitch_rad": round(pitch, 4) + 0.0,
+            "mount_yaw_rad": round(yaw, 4) + 0.0}
+
+
+def check(
+    up_sensor: np.ndarray,
+    cfg: ConditioningConfig,
+    *,
+    forward_sensor: np.ndarray | None = None,
+    vehicle_from_sensor_axes: np.ndarray | None = None,
+) -> GravityCheck:
+    """Check a measured up (mean specific force, sensor axes) against the configured mounting.
+
+    ``vehicle_from_sensor_axes`` replaces the configured mounting (a levelled one, live).
+    """
+    u = np.asarray(up_sensor, dtype=np.float64).reshape(3)
+    magnitude = float(np.linalg.norm(u))
+    u = u / magnitude
+    u_t = (float(u[0]), float(u[1]), float(u[2]))
+    rot = vehicle_from_sensor(cfg) if vehicle_from_sensor_axes is None else vehicle_from_sensor_axes
+    uv = rot @ u
+    uv_t = (float(uv[0]), float(uv[1]), float(uv[2]))
+    angle = math.degrees(math.acos(max(-1.0, min(1.0, float(uv[2])))))
+    k, sign, _ = _axis_of(u)
+    axis = f"{'+' if sign > 0 else '-'}{_AXES[k]}"
+    ok = angle <= MAX_TILT_DEG
+    where = (f"gravity is on {axis} of the sensor ({cfg.sensor_frame.upper()}, {magnitude:.2f} m/s^2 mean specific "
+             f"force), {angle:.1f} deg from vehicle up with the configured mounting")
+    if ok:
+        return GravityCheck(u_t, uv_t, angle, True, axis, magnitude, where + ": ok")
+    suggestion = _suggest(u, cfg, forward_sensor)
+    fk, fsign, _ = _axis_of(sensor_to_flu(cfg) @ u)
+    pose = _POSE[(_AXES[fk], fsign)]
+    settings = ", ".join(f"conditioning.{k}: {v:g}" for k, v in suggestion.items())
+    if forward_sensor is not None:
+        fa, fs_, _ = _axis_of(forward_sensor)
+        yaw_note = f" (forward is {'+' if fs_ > 0 else '-'}{_AXES[fa]} of the sensor, from the turns)"
+    else:
+        yaw_note = (" (yaw is unknown from gravity: conditioning.mount_yaw_rad must also turn the sensor axis that "
+                    "points forward onto x)")
+    message = f"{where}: it looks mounted {pose}; try {settings}{yaw_note}"
+    return GravityCheck(u_t, uv_t, angle, False, axis, magnitude, message, suggestion, forward_sensor is not None)
+
+
+def check_record(
+    stamp_ns: np.ndarray, acc: np.ndarray, gyro: np.ndarray | None, cfg: ConditioningConfig
+) -> GravityCheck | None:
+    """:func:`check` for a whole record (the offline replay); None when no sample is usable."""
+    up = record_up(stamp_ns, acc, saturation_m_s2=cfg.accel_saturation_m_s2)
+    if up is None:
+        return None
+    forward = None
+    first = check(up, cfg)
+    if not first.ok and gyro is not None:
+        forward = forward_from_turns(stamp_ns, acc, gyro, cfg, up)
+    return first if forward is None else check(up, cfg, forward_sensor=forward)

@@ -1,0 +1,529 @@
+"""``npts-roll replay BAG``: road tests through the model, live over topics or offline.
+
+Offline (``--offline --out DIR``) runs the same :class:`~npts_roll.core.pipeline.Pipeline` as the node,
+in-process, deterministically and as fast as the machine allows, with the node's settings
+(``--params FILE``, the node's own parameters file, and the ``--sensor-frame`` and
+``--mount-rpy-deg`` shortcuts over it), and writes:
+
+* ``DIR/predictions.mcap``: the node's per-sample output topics (``/npts/accel``,
+  ``/patient/accel``, ``/npts/state``), stamped with the input stamps;
+* ``DIR/psd.csv``: whole-record Welch PSDs of NPTS vertical, NPTS roll, patient vertical and
+  floor vertical, plus the measured ones when the bag has body IMUs, up to Nyquist: the paper's
+  settings where the record allows, shorter segments otherwise (:func:`~npts_roll.analysis.spectra.adapt_welch`);
+* ``DIR/summary.json``: messages read, accepted, rejected by cause, outputs written, wall time
+  and real-time factor, the rate estimate (``rate``), the Welch settings and why (``welch``),
+  PSD peak frequencies, ISO 2631-1 metrics with the band they cover (``band_limit_hz``), the floor
+  vertical and unweighted patient r.m.s., ``resample`` and ``warnings``, and the ``files`` written, and under ``settings``
+  every parameter of the run by the node's names (a params file: ``--params DIR/summary.json``);
+* ``DIR/report.png``: the PSDs like the paper's Fig. 5, measured spectra overlaid, the floor
+  (input) PSD, the ISO 2631-1 box and the band above the band limit shaded.
+
+Below 200 Hz the ISO 2631-1 metrics are band-limited (0.4 fs) and one warning on stderr says so;
+progress goes to stderr on a terminal, or after :data:`PROGRESS_QUIET_S` otherwise.
+
+Live (the default) publishes the bag's messages as ``ros2 bag play`` would: raw CDR, timed by the
+recorded receive times, for a running ``roll_node`` to answer (see :mod:`npts_roll.ros.player`).
+Nothing is lost: every message read is either answered or counted as rejected, by cause.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import signal
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from warnings import catch_warnings, simplefilter
+
+import numpy as np
+
+from ..analysis.identify import body_spectra
+from ..analysis.iso2631 import FULL_BAND_FS_HZ, ISO_BAND_HZ, MIN_FS_HZ, ExposureMeter, band_limit_hz
+from ..analysis.monitoring import EXPOSURES, prediction_spectra
+from ..analysis.spectra import Spectrum, adapt_welch
+from ..core.conditioning import ACCEPTED, ConditioningConfig
+from ..core.errors import BagError, InputDataError, NptsRollError, OutputError, ParameterError
+from ..core.gravity import check_record
+from ..core.integrate import IntegratorConfig
+from ..core.measured import UNMEASURED_KEY, MeasuredChannels, SensorAxes, null_unmeasured
+from ..core.params import RollParams
+from ..core.pipeline import Predictions
+from ..core.rate import estimate_rate_hz
+from ..io import topics
+from ..io.bags import BagSource, ImuRead, find_imu_topic, open_bag, read_imu, write_bag
+from ..io.cdr import ImuBatch, encode_accel_stamped_batch, encode_joint_state_batch
+from ..io.csvio import CsvOptions, is_csv
+from ..io.resample import ResampleInfo, resample_imu
+from .report import ReportWorker
+from .settings import Settings, flat_values
+
+NPTS_TOPIC = "/npts/imu"
+PATIENT_TOPIC = "/patient/imu"
+#: The node's per-sample outputs, as absolute names in predictions.mcap.
+#: A run that is not on a terminal prints progress only after this long, and then at most this often [s].
+PROGRESS_QUIET_S = 10.0
+OUTPUT_TOPICS = {f"/{name}": topics.TYPES[name] for name in (topics.NPTS_ACCEL, topics.PATIENT_ACCEL, topics.NPTS_STATE)}
+
+
+def write_predictions(
+    path: Path, pred: Predictions, *, npts_frame: str = topics.NPTS_FRAME, patient_frame: str = topics.PATIENT_FRAME
+) -> int:
+    """The node's per-sample outputs for ``pred`` into an mcap bag; returns messages written."""
+    n = len(pred)
+    zeros = np.zeros(n)
+    npts_lin = np.column_stack([zeros, pred.npts_lateral_m_s2, pred.npts_vertical_m_s2])
+    npts_ang = np.column_stack([pred.npts_roll_acc_rad_s2, zeros, zeros])
+    pat_lin = np.column_stack([zeros, pred.patient_lateral_m_s2, pred.patient_vertical_m_s2])
+    with write_bag(path, storage="mcap", custom_data={"npts_roll.offline_replay": "true"}) as sink:
+        for topic, msgtype in OUTPUT_TOPICS.items():
+            sink.add_topic(topic, msgtype)
+        sink.write_raw_batch("/npts/accel", pred.stamp_ns,
+                             encode_accel_stamped_batch(pred.stamp_ns, npts_frame, npts_lin, npts_ang))
+        sink.write_raw_batch("/patient/accel", pred.stamp_ns,
+                             encode_accel_stamped_batch(pred.stamp_ns, patient_frame, pat_lin, np.zeros((n, 3))))
+        sink.write_raw_batch("/npts/state", pred.stamp_ns,
+                             encode_joint_state_batch(pred.stamp_ns, npts_frame, list(topics.STATE_JOINTS),
+                                                      pred.state[:, :3], pred.state[:, 3:]))
+    return 3 * n
+
+
+def offline(
+    bag: str | Path,
+    out_dir: str | Path,
+    *,
+    topic: str | None = None,
+    params: RollParams | None = None,
+    integrator: IntegratorConfig | None = None,
+    conditioning: ConditioningConfig | None = None,
+    settings: Settings | None = None,
+    write_mcap: bool = True,
+    plot: bool = True,
+    resample_hz: float | None = None,
+    progress: bool = True,
+    csv: CsvOptions | None = None,
+) -> dict[str, object]:
+    """Run a bag (or a CSV recording) through the pipeline; write the outputs into ``out_dir``; return the summary.
+
+    ``topic`` may be a message path to an Imu nested in another message (``/imu.imu``); ``csv``
+    says how to read a ``.csv`` recording (units, rate).
+
+    ``settings`` are the node's (:func:`npts_roll.tools.settings.load_settings` of its params file),
+    applied as the node applies them: model, integrator, conditioning, Welch (``psd.*`` at
+    ``imu_rate_hz`` or the estimated rate), ISO exposure duration and frame ids. ``params``,
+    ``integrator`` and ``conditioning``, when given, replace those parts of them.
+
+    ``resample_hz`` puts the floor IMU on a uniform grid at that rate first
+    (:func:`~npts_roll.io.resample.resample_imu`); ``progress`` allows stage lines on stderr
+    (on a terminal, or after :data:`PROGRESS_QUIET_S`).
+
+    All or nothing: the outputs are written into a staging directory inside ``out_dir``
+    (``.partial-<pid>``) and moved to their names only once every one of them is complete,
+    ``summary.json`` last. A run that fails or is interrupted (KeyboardInterrupt, or the CLI's
+    SIGTERM) removes what it wrote, and ``out_dir`` itself if the run created it, then re-raises:
+    no half-written bag, no report.png left to block a rerun. (The run is one batch, so an
+    interrupted run has no partial result worth keeping.) Only a SIGKILL can leave a staging
+    directory behind; the next run into the same directory removes it once its process is gone.
+
+    ``out_dir`` may be missing or an empty directory. An output that cannot be written (the path
+    or a parent is a file, the filesystem is read-only or full, permission denied) raises
+    :class:`~npts_roll.core.errors.OutputError`, one line naming the path and the cause.
+    """
+    t0 = time.perf_counter()
+    settings = (settings or Settings.defaults()).with_parts(params=params, integrator=integrator,
+                                                           conditioning=conditioning)
+    out = Path(out_dir)
+    created = _prepare_out_dir(out)
+    staging = out / f"{_STAGING_PREFIX}{os.getpid()}"
+    worker: ReportWorker | None = None
+    try:
+        try:
+            staging.mkdir()
+        except OSError as exc:
+            raise _output_error(exc, out, staging) from None
+        worker = ReportWorker().start() if plot else None
+        try:
+            summary = _offline(bag, staging, worker, t0, topic=topic, settings=settings, write_mcap=write_mcap,
+                               resample_hz=resample_hz, progress=_Progress(t0, enabled=progress), csv=csv)
+        except OSError as exc:
+            raise _output_error(exc, out, staging) from None
+        except BagError as exc:
+            if str(staging) not in str(exc):
+                raise
+            # The bag writer's own refusal (it could not create predictions.mcap): the user's path.
+            raise OutputError(str(exc).replace(str(staging), str(out))) from None
+        _commit(staging, out)
+        return summary
+    except BaseException as exc:
+        if worker is not None:
+            worker.cancel()  # first, so it writes nothing more into the staging directory
+        if (out / "summary.json").exists() and not staging.exists():  # came after a complete commit
+            exc.add_note(f"the outputs in {out} are complete")
+        else:
+            _discard(staging, created)
+            if not isinstance(exc, NptsRollError):
+                exc.add_note(f"nothing was written to {out}")
+        raise
+    finally:
+        if worker is not None:
+            worker.close()
+
+
+#: Name of the staging directory inside the output directory, followed by the writer's pid.
+_STAGING_PREFIX = ".partial-"
+#: Outputs in the order they are moved into place; summary.json last marks a complete run.
+_OUTPUTS = ("predictions.mcap", "psd.csv", "report.png", "summary.json")
+
+
+def _prepare_out_dir(out: Path) -> list[Path]:
+    """Check (and create) the output directory; return the directories created, outermost first."""
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"output directory {out} is a file; choose a directory path")
+    if out.is_dir():
+        _remove_stale_staging(out)
+        if any(out.iterdir()):
+            raise OutputError(f"output directory {out} is not empty; choose a new one or delete it")
+        return []
+    missing = [d for d in (out, *out.parents) if not d.exists()]
+    first_existing = next((d for d in out.parents if d.exists()), None)
+    if first_existing is not None and not first_existing.is_dir():
+        raise OutputError(f"cannot create output directory {out}: {first_existing} is a file, not a directory")
+    try:
+        out.mkdir(parents=True)
+    except OSError as exc:
+        raise OutputError(f"cannot create output directory {out}: {exc.strerror or exc}") from None
+    return missing[::-1]
+
+
+def _remove_stale_staging(out: Path) -> None:
+    """Remove staging directories left by a run that was killed (SIGKILL) and is gone."""
+    for entry in out.glob(f"{_STAGING_PREFIX}*"):
+        pid = entry.name[len(_STAGING_PREFIX):]
+        if pid.isdigit() and int(pid) != os.getpid() and not _running(int(pid)) and entry.is_dir():
+            shutil.rmtree(entry, ignore_errors=True)
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)  # signal 0: only asks whether the process exists (kill(2))
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, under another user
+        return True
+    return True
+
+
+def _commit(staging: Path, out: Path) -> None:
+    """Move the finished outputs into place (same filesystem: each rename is atomic).
+
+    SIGINT and SIGTERM wait until every output is in place, so that the outputs of a run are
+    all there or none are; one that came meanwhile is handled right after, on a complete run.
+    """
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        for name in _OUTPUTS:
+            if (staging / name).exists():
+                os.rename(staging / name, out / name)
+        staging.rmdir()
+    except OSError as exc:
+        for name in _OUTPUTS:  # undo: a half-committed run is no run
+            with contextlib.suppress(OSError):
+                _remove(out / name)
+        raise _output_error(exc, out, staging) from None
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink()
+
+
+def _discard(staging: Path, created: list[Path]) -> None:
+    """Remove what a failed run wrote: the staging directory, then the directories it created.
+
+    A second Ctrl-C waits until this is done, rather than leave half of it.
+    """
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        shutil.rmtree(staging, ignore_errors=True)
+        for directory in reversed(created):  # innermost first; only if still empty
+            with contextlib.suppress(OSError):
+                directory.rmdir()
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+
+
+def _output_error(exc: OSError, out: Path, staging: Path) -> OutputError:
+    """One line naming the path (as the user named it, not the staging name) and the cause."""
+    cause = exc.strerror or str(exc)
+    if exc.filename:
+        name = Path(str(exc.filename))
+        with contextlib.suppress(ValueError):
+            name = out / name.relative_to(staging)
+        return OutputError(f"cannot write {name}: {cause}")
+    return OutputError(f"cannot write the outputs into {out}: {cause}")
+
+
+def _offline(
+    bag: str | Path,
+    out: Path,
+    worker: ReportWorker | None,
+    t0: float,
+    *,
+    topic: str | None,
+    settings: Settings,
+    write_mcap: bool,
+    resample_hz: float | None = None,
+    progress: _Progress | None = None,
+    csv: CsvOptions | None = None,
+) -> dict[str, object]:
+    progress = progress or _Progress(t0, enabled=False)
+    source_in = open_floor_input(bag, topic=topic, csv=csv)
+    name, floor, bodies = source_in.name, source_in.read, source_in.bodies
+    channels = MeasuredChannels.from_sensor(source_in.axes, settings.conditioning.sensor_to_sae())
+    t_read = time.perf_counter()
+    if floor.n_accepted == 0:
+        raise BagError(f"{bag}: topic {name} has no decodable messages ({floor.n_rejected} rejected)")
+    pipe = settings.make_pipeline()
+    imu = floor.imu
+    resample_info: ResampleInfo | None = None
+    if resample_hz is not None:
+        imu, resample_info = resample_imu(imu, resample_hz)
+        # Measured body spectra are taken at the floor's rate, so the bodies go on the same grid.
+        bodies = {t: resample_imu(b, resample_hz)[0] for t, b in bodies.items()}
+    progress.stage(f"read {floor.n_read} messages; running the model on {len(imu)} samples")
+    status, pred = pipe.push_batch(imu.stamp_ns, imu.linear_acceleration, imu.angular_velocity, imu.orientation)
+    # Gravity and axis check (docs/model.md): said once on stderr, kept in summary.json.
+    gravity_check = check_record(imu.stamp_ns, imu.linear_acceleration, imu.angular_velocity, pipe.conditioning)
+    warnings: list[str] = []
+    if gravity_check is not None and not gravity_check.ok:
+        warnings.append(gravity_check.message)
+    t_model = time.perf_counter()
+    if len(pred) < 2:
+        raise BagError(f"{bag}: only {len(pred)} usable samples on {name}; nothing to analyse")
+    progress.stage(f"analysing {len(pred)} predictions")
+    if not np.any(np.diff(pred.stamp_ns) > 0):  # checked, not left to the rate estimate's generic error
+        raise BagError(f"{bag}: the stamps on {name} never increase; no sampling rate to analyse at")
+    rate = estimate_rate_hz(pred.stamp_ns)
+    # The node's rule: imu_rate_hz when set, else the rate of the stamps.
+    fs_hz = settings.imu_rate_hz or rate.rate_hz
+    try:
+        choice = adapt_welch(settings.welch_at(fs_hz), len(pred))
+    except ParameterError as exc:
+        raise BagError(f"{bag}: {exc}") from exc
+    config = choice.config
+    # Resampling up adds no bandwidth: the band the sensor measured is what the metrics cover.
+    sensor_fs_hz = resample_info.input_rate_hz if resample_info is not None else fs_hz
+    with contextlib.ExitStack() as quiet:
+        if not channels.complete:
+            # Channels not measured are zeros; numpy's arithmetic warnings on them (0/0, log of 0)
+            # would describe numbers that are nulled below. Only those are silenced.
+            quiet.enter_context(catch_warnings())
+            simplefilter("ignore", RuntimeWarning)
+            quiet.enter_context(np.errstate(all="ignore"))
+        spectra = prediction_spectra(pred, config)
+        measured = body_spectra(bodies.get(NPTS_TOPIC), bodies.get(PATIENT_TOPIC), config) if bodies else {}
+        exposure, band_limit = _exposure(pred, fs_hz, sensor_fs_hz, settings.exposure_duration_s)
+    null_unmeasured({"iso2631": exposure}, channels)  # before the report sees them
+    shown = {k: v for k, v in spectra.items() if channels.measures(k)}  # report and psd.csv
+    if band_limit is None:
+        warnings.append(f"no ISO 2631-1 metrics: the record is at {fs_hz:.4g} Hz, below the {MIN_FS_HZ:g} Hz minimum")
+    elif band_limit < ISO_BAND_HZ[1]:
+        warnings.append(
+            f"ISO 2631-1 metrics cover {ISO_BAND_HZ[0]:g}-{band_limit:.3g} Hz only, not {ISO_BAND_HZ[0]:g}-"
+            f"{ISO_BAND_HZ[1]:g} Hz: the IMU records at {sensor_fs_hz:.4g} Hz (the whole band needs "
+            f"{FULL_BAND_FS_HZ:g} Hz); compare them only with metrics over the same band"
+        )
+    for text in warnings:
+        print(f"npts-roll replay: warning: {text}", file=sys.stderr, flush=True)
+    t_analysis = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    files = ["psd.csv", "summary.json"]
+    if worker is not None:  # drawn in parallel with the writing below
+        progress.stage("drawing report.png")
+        worker.submit(out / "report.png", shown, measured, title=f"{Path(bag).name}: {name}" + _not_measured_note(channels),
+                      metrics=exposure, band_limit_hz=band_limit)
+        files.append("report.png")
+    if write_mcap:
+        progress.stage(f"writing predictions.mcap ({3 * len(pred)} messages)")
+        files.append("predictions.mcap")
+    written = write_predictions(out / "predictions.mcap", pred, npts_frame=settings.npts_frame_id,
+                                patient_frame=settings.patient_frame_id) if write_mcap else 0
+    t_write = time.perf_counter()
+    _write_psd_csv(out / "psd.csv", shown, measured)
+    counters = pipe.counters.as_dict()
+    read_rejections = floor.rejected_by_reason()
+    duration_s = (pred.stamp_ns.max() - pred.stamp_ns.min()) * 1e-9  # answered only: a bad stamp is no time
+    summary: dict[str, object] = {
+        "bag": str(bag),
+        "topic": name,
+        "messages_read": floor.n_read,
+        "decode_rejected": read_rejections,
+        "samples": len(imu),
+        "accepted": int(np.count_nonzero(status == ACCEPTED)),
+        "answered": counters["answered"],
+        "rejected": counters["rejected"],
+        "resets": counters["resets"],
+        "outputs_written": written,
+        "fs_hz": fs_hz,
+        "rate": rate.as_dict(),
+        "resample": resample_info.as_dict() if resample_info is not None else None,
+        "record_duration_s": duration_s,
+        "psd_peak_hz": {k: s.peak_hz() for k, s in spectra.items()},
+        "measured_psd_peak_hz": {k: s.peak_hz() for k, s in measured.items()},
+        "psd_max_frequency_hz": float(next(iter(spectra.values())).freq_hz[-1]),
+        "iso2631": exposure,
+        "band_limit_hz": band_limit,
+        "iso_band_hz": [ISO_BAND_HZ[0], band_limit] if band_limit is not None else None,
+        # Mean removed: gravity, mounting offsets and a mean patient load are not vibration.
+        "floor_vertical_rms_m_s2": float(np.std(pred.floor_vertical_m_s2)),
+        "patient_vertical_rms_m_s2": float(np.std(pred.patient_vertical_m_s2)),
+        "patient_lateral_rms_m_s2": float(np.std(pred.patient_lateral_m_s2)),
+        "welch": choice.as_dict(),
+        "warnings": warnings,
+        "files": files,
+        "model": settings.params.to_dict(),
+        # Every parameter of the run under the node's names: a params file as it stands.
+        "settings": flat_values(settings),
+        "gravity_check": None if gravity_check is None else {
+            **gravity_check.as_dict(), "level": pipe.conditioning.level, "level_note": pipe.level_note,
+            "levelled_rpy_rad": pipe.level_rpy_rad},
+    }
+    null_unmeasured(summary, channels)
+    # Nothing is lost: every message read was decoded or counted as not decodable, and every sample
+    # handed to the pipeline (the decoded ones, or the resampled grid) was answered or rejected.
+    pipeline_in = resample_info.samples_out if resample_info is not None else floor.n_accepted
+    accounted = int(counters["answered"]) + sum(pipe.counters.rejected.values())  # type: ignore[call-overload]
+    summary["unaccounted"] = (floor.n_read - floor.n_accepted - floor.n_rejected) + (pipeline_in - accounted)
+    if summary["unaccounted"] != 0:
+        raise RuntimeError(f"{summary['unaccounted']} messages of {bag} are unaccounted for: this is a bug")
+    if worker is not None:
+        worker.wait()
+    t_end = time.perf_counter()
+    wall = t_end - t0
+    summary["wall_s"] = {"total": wall, "read": t_read - t0, "model": t_model - t_read, "analysis": t_analysis - t_model,
+                         "write_predictions": t_write - t_analysis, "report": t_end - t_write}
+    summary["real_time_factor"] = duration_s / wall if wall > 0 else None
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    progress.done()
+    return summary
+
+
+def _exposure(
+    pred: Predictions, fs_hz: float, sensor_fs_hz: float, exposure_duration_s: float | None = None
+) -> tuple[dict[str, dict[str, object] | None], float | None]:
+    """ISO 2631-1 metrics per axis and the band they cover (None, None below MIN_FS_HZ)."""
+    out: dict[str, dict[str, object] | None] = {}
+    try:
+        band_hz = min(band_limit_hz(fs_hz), band_limit_hz(sensor_fs_hz))
+    except ParameterError:
+        return dict.fromkeys(EXPOSURES), None
+    for name, (attr, weighting) in EXPOSURES.items():
+        meter = ExposureMeter(fs_hz, weighting, exposure_duration_s=exposure_duration_s)
+        meter.push(getattr(pred, attr))
+        metrics = meter.metrics
+        if metrics is None:
+            out[name] = None
+            continue
+        row = asdict(metrics)
+        row["band_limit_hz"] = band_hz
+        row["full_band"] = band_hz >= ISO_BAND_HZ[1]
+        out[name] = row
+    return out, band_hz
+
+
+class _Progress:
+    """Stage lines on stderr: as they come on a terminal, else only once a run has gone on for a while.
+
+    A test or a pipe gets nothing for a run shorter than :data:`PROGRESS_QUIET_S`, and then at most
+    one line per :data:`PROGRESS_QUIET_S`; a terminal gets every stage.
+    """
+
+    def __init__(self, t0: float, *, enabled: bool = True) -> None:
+        self._t0 = t0
+        self._tty = enabled and sys.stderr.isatty()
+        self._enabled = enabled
+        self._last = t0
+        self._shown = False
+
+    def stage(self, text: str) -> None:
+        if not self._enabled:
+            return
+        now = time.perf_counter()
+        if self._tty or (now - self._t0 >= PROGRESS_QUIET_S and now - self._last >= PROGRESS_QUIET_S):
+            print(f"npts-roll replay: [{now - self._t0:6.1f} s] {text}", file=sys.stderr, flush=True)
+            self._last = now
+            self._shown = True
+
+    def done(self) -> None:
+        if self._shown:
+            print(f"npts-roll replay: [{time.perf_counter() - self._t0:6.1f} s] done", file=sys.stderr, flush=True)
+
+
+@dataclass(frozen=True, eq=False)
+class FloorInput:
+    """The floor IMU of a recording, its body IMUs, and which sensor axes it really measured."""
+
+    name: str
+    """Message path of the floor Imu in a bag, or the CSV file's name."""
+    read: ImuRead
+    bodies: dict[str, ImuBatch]
+    axes: SensorAxes
+
+
+def open_floor_input(path: str | Path, *, topic: str | None = None, csv: CsvOptions | None = None) -> FloorInput:
+    """Read the floor IMU from a bag (plain or nested Imu) or a CSV recording."""
+    if is_csv(path):
+        if topic is not None:
+            raise InputDataError(f"{path} is a CSV recording: it has no topics, drop --topic {topic}")
+        rec = (csv or CsvOptions()).read(path)
+        read = ImuRead(topic=Path(path).name, imu=rec.imu, log_time_ns=rec.imu.stamp_ns, n_read=rec.n_rows, rejected=())
+        return FloorInput(Path(path).name, read, {}, rec.axes)
+    with open_bag(path) as source:
+        name = find_imu_topic(source, topic)
+        floor = read_imu(source, name)
+        bodies = _read_bodies(source, exclude=name)
+        recorded = source.custom_data.get(UNMEASURED_KEY)
+    imu = floor.imu
+    axes = SensorAxes.from_imu_covariances(imu.linear_acceleration_cov, imu.angular_velocity_cov)
+    if recorded:
+        try:
+            missing = str(json.loads(recorded).get(name, ""))
+        except (ValueError, AttributeError):
+            raise BagError(f"bag {path}: custom_data {UNMEASURED_KEY} is not a JSON object; rewrite it with make-bag") from None
+        axes = axes & SensorAxes.from_names(missing, f"the bag's {UNMEASURED_KEY} lists {missing}")
+    return FloorInput(name, floor, bodies, axes)
+
+
+def _not_measured_note(channels: MeasuredChannels) -> str:
+    missing = channels.not_measured()
+    return f" (not measured: {', '.join(missing)})" if missing else ""
+
+
+def _read_bodies(source: BagSource, *, exclude: str) -> dict[str, ImuBatch]:
+    topics = source.topics()
+    found: dict[str, ImuBatch] = {}
+    for topic in (NPTS_TOPIC, PATIENT_TOPIC):
+        if topic != exclude and topics.get(topic) == "sensor_msgs/msg/Imu":
+            found[topic] = read_imu(source, topic).imu
+    return found
+
+
+def _write_psd_csv(path: Path, spectra: dict[str, Spectrum], measured: dict[str, Spectrum]) -> None:
+    first = next(iter(spectra.values()))
+    columns = {"frequency_hz": first.freq_hz}
+    for k, s in spectra.items():
+        columns[f"{k}_{s.units}"] = s.psd
+    for k, s in measured.items():
+        columns[f"measured_{k}_{s.units}"] = s.psd
+    header = ",".join(columns)
+    np.savetxt(path, np.column_stack(list(columns.values())), delimiter=",", header=header, comments="", fmt="%.8g")
+
+
+# --- command line --------------------------------------------------------------------------------

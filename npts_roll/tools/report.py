@@ -1,0 +1,282 @@
+"""Report figures (matplotlib Agg, headless): the PSDs like the seed paper's Fig. 5.
+
+Three panels as in the paper (NPTS vertical, NPTS roll, patient vertical), a fourth with the
+floor (input) vertical PSD the predictions come from, and a box with the ISO 2631-1 metrics and
+health zone of the patient. Above the usable band limit (``band_limit_hz``: 0.4 fs below 200 Hz,
+see :mod:`npts_roll.analysis.iso2631`) the frequency axis is shaded: the metrics do not cover it and a
+real IMU's anti-alias filter is already rolling off there.
+
+The figure is drawn with matplotlib's object API (``Figure`` + ``FigureCanvasAgg``), not pyplot:
+no global state, no GUI backend selection, and a cheaper import. :class:`ReportWorker` draws it in
+a forked process, so that importing matplotlib and loading its fonts (about a second on a busy
+2-core machine) overlaps the replay's own work instead of adding to it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import multiprocessing as mp
+import os
+import signal
+import sys
+import traceback
+from collections.abc import Mapping
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+from ..analysis.spectra import Spectrum
+
+PANELS = (
+    ("npts_vertical", "(a) NPTS, vertical", "PSD [(m/s$^2$)$^2$/Hz]"),
+    ("npts_roll", "(b) NPTS, roll", "PSD [(rad/s$^2$)$^2$/Hz]"),
+    ("patient_vertical", "(c) patient, vertical", "PSD [(m/s$^2$)$^2$/Hz]"),
+)
+#: The input panel, drawn when the floor spectrum is among the predicted ones.
+FLOOR_PANEL = ("floor_vertical", "(d) floor, vertical (input)", "PSD [(m/s$^2$)$^2$/Hz]")
+#: Rows of the metrics box: (axis key, label).
+METRIC_ROWS = (("patient_vertical", "patient vertical"), ("patient_lateral", "patient lateral"))
+
+
+def metrics_text(metrics: Mapping[str, Mapping[str, Any] | None], band_limit_hz: float | None) -> str:
+    """The ISO 2631-1 box: a_w, VDV, MTVV and health zone per axis, and the band they cover."""
+    lines = ["ISO 2631-1 (indicators, adult-derived)"]
+    for key, label in METRIC_ROWS:
+        m = metrics.get(key)
+        if not m:
+            lines.append(f"{label}: not evaluated")
+            continue
+        lines.append(
+            f"{label} ({m['weighting']}): a_w {m['a_w_rms_m_s2']:.3g} m/s$^2$, VDV {m['vdv_m_s175']:.3g} m/s$^{{1.75}}$, "
+            f"MTVV {m['mtvv_exp_m_s2']:.3g} m/s$^2$, zone {m['health_zone']}"
+        )
+    if band_limit_hz is None:
+        lines.append("band: not evaluated")
+    else:
+        full = band_limit_hz >= 80.0
+        lines.append(f"band 0.5-{band_limit_hz:.3g} Hz" + ("" if full else " (band-limited: less than 0.5-80 Hz)"))
+    return "\n".join(lines)
+
+
+def plot_report(
+    path: str | Path,
+    predicted: dict[str, Spectrum],
+    measured: dict[str, Spectrum] | None = None,
+    *,
+    title: str = "",
+    before: dict[str, Spectrum] | None = None,
+    fmax_hz: float = 40.0,
+    metrics: Mapping[str, Mapping[str, Any] | None] | None = None,
+    band_limit_hz: float | None = None,
+) -> Path:
+    """PSD panels (the floor's too when given); measured spectra overlaid, a 'before' prediction for fits.
+
+    ``metrics`` (summary.json's ``iso2631``) adds the ISO 2631-1 box; ``band_limit_hz`` shades the
+    frequencies above it. The axis ends at ``fmax_hz`` or at Nyquist, whichever is lower.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    panels = list(PANELS) + ([FLOOR_PANEL] if FLOOR_PANEL[0] in predicted else [])
+    nyquist = min((s.freq_hz[-1] for s in predicted.values()), default=fmax_hz)
+    fmax_hz = min(fmax_hz, float(nyquist))
+    box = metrics is not None
+    fig = Figure(figsize=(8, 2.6 * len(panels) + (1.1 if box else 0.0)), dpi=100)
+    axes = fig.subplots(len(panels), 1, sharex=True)
+    for ax, (key, label, ylabel) in zip(axes, panels, strict=True):
+        curves = []
+        if before and key in before:
+            curves.append((before[key], dict(color="0.6", lw=1.0, ls="--", label="model, before fit")))
+        if key in predicted:
+            label = "floor IMU, conditioned" if key == FLOOR_PANEL[0] else ("model, fitted" if before else "model")
+            curves.append((predicted[key], dict(color="C0", lw=1.4, label=label)))
+        if measured and key in measured:
+            curves.append((measured[key], dict(color="C3", lw=1.0, alpha=0.8, label="measured")))
+        drawn = 0
+        for spectrum, style in curves:
+            # Only what is shown (cheaper to draw); no DC bin, which mean removal empties.
+            # Nor zeros, which a log axis cannot show (matplotlib warns "no positive values").
+            keep = (spectrum.freq_hz > 0.0) & (spectrum.freq_hz <= fmax_hz * 1.05) & (spectrum.psd > 0.0)
+            if keep.any():
+                ax.semilogy(spectrum.freq_hz[keep], spectrum.psd[keep], **style)
+                drawn += 1
+        ax.set_title(label, loc="left", fontsize=10)
+        ax.set_ylabel(ylabel)
+        if band_limit_hz is not None and band_limit_hz < fmax_hz:
+            ax.axvspan(band_limit_hz, fmax_hz, color="0.85", zorder=0,
+                       label=f"above the {band_limit_hz:.3g} Hz band limit")
+        ax.set_xlim(0.0, fmax_hz)
+        ax.grid(True, which="major", alpha=0.3)
+        if drawn:
+            ax.legend(fontsize=8, loc="upper right")
+        elif curves:
+            ax.text(0.5, 0.5, "PSD zero everywhere", transform=ax.transAxes, ha="center", va="center")
+    axes[-1].set_xlabel("frequency [Hz]")
+    if title:
+        fig.suptitle(title, fontsize=11)
+    height_in = fig.get_figheight()
+    bottom = (1.1 + 0.45) / height_in if box else 0.45 / height_in
+    if metrics is not None:
+        fig.text(0.02, 0.01, metrics_text(metrics, band_limit_hz), fontsize=8, family="monospace", va="bottom")
+    fig.subplots_adjust(left=0.12, right=0.97, top=1.0 - (0.6 if title else 0.35) / height_in, bottom=bottom,
+                        hspace=0.35)
+    out = Path(path)
+    FigureCanvasAgg(fig).print_png(out)
+    return out
+
+
+#: prctl(2) option: the signal the kernel sends this process when its parent dies (linux/prctl.h).
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Tie the forked worker's life to its parent's, and let go of the caller's terminal and pipes.
+
+    On Linux the kernel sends SIGKILL to the worker as soon as its parent dies, however the parent
+    dies (prctl(2), PR_SET_PDEATHSIG), so even a SIGKILL of the command leaves no orphan. Elsewhere
+    the worker notices the parent's end of the pipe closing (EOFError on ``recv``). Its standard
+    streams go to /dev/null: a worker must not hold the caller's stdout and stderr open, or a
+    script's ``communicate()`` waits for it.
+    """
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    if os.getppid() != parent_pid:  # the parent died before the line above took effect
+        os._exit(0)
+    null = os.open(os.devnull, os.O_RDWR)
+    for fd in (0, 1, 2):
+        os.dup2(null, fd)
+    os.close(null)
+
+
+def _worker(conn: Connection, parent_pid: int) -> None:
+    # The parent owns the interrupt: the worker ignores Ctrl-C sent to the whole process group and
+    # dies on SIGTERM by default, instead of running the parent's Python handlers it inherited.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+    _die_with_parent(parent_pid)
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        warm = Figure(figsize=(1, 1))  # load fonts and the Agg renderer while the parent computes
+        warm.add_subplot().semilogy([1, 2], [1, 10])
+        FigureCanvasAgg(warm).draw()
+        request = conn.recv()
+    except EOFError:  # the parent went away or cancelled: nothing to draw
+        return
+    if request is None:
+        return
+    args, kwargs = request
+    try:
+        plot_report(*args, **kwargs)
+        reply: tuple[str, ...] | None = None
+    except OSError as exc:  # the parent turns it into a one-line output error naming the path
+        reply = ("oserror", str(exc.errno or 0), exc.strerror or str(exc), str(exc.filename or ""))
+    except Exception as exc:  # report the failure to the parent rather than die silently
+        reply = ("error", f"{type(exc).__name__}: {exc}", traceback.format_exc())
+    with contextlib.suppress(OSError):
+        conn.send(reply)
+    conn.close()
+
+
+class ReportWorker:
+    """A forked process that draws one report: ``start()`` early, ``submit()``, then ``wait()``.
+
+    ``close()`` ends the process on every path (``offline`` calls it in a ``finally``): the worker
+    never outlives the command, not even a SIGKILL of it on Linux (see :func:`_die_with_parent`).
+    Falls back to drawing in-process where fork is unavailable.
+    """
+
+    def __init__(self) -> None:
+        self._proc: Any = None
+        self._conn: Connection | None = None
+        self._inline: tuple[tuple[Any, ...], dict[str, Any]] | None = None
+
+    @property
+    def pid(self) -> int | None:
+        """The worker's process id while it runs (None when drawing in-process or closed)."""
+        return None if self._proc is None else int(self._proc.pid)
+
+    def start(self) -> ReportWorker:
+        # A daemonic process (a pool's worker) may not have children: draw in-process there.
+        # PR_SET_PDEATHSIG follows the forking *thread*; the worker lives only within the call
+        # that started it, so the thread outlives it.
+        if "fork" in mp.get_all_start_methods() and not mp.current_process().daemon:
+            ctx = mp.get_context("fork")
+            parent, child = ctx.Pipe()
+            self._proc = ctx.Process(target=_worker, args=(child, os.getpid()), daemon=True)
+            # No signal may reach the child before it has replaced the handlers it inherits; one
+            # that arrives meanwhile waits, blocked, and is handled by the parent right after.
+            masked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+            try:
+                self._proc.start()
+                self._conn = parent
+                child.close()
+                # Dropped while masked: a pending signal handled in its __del__ would be lost
+                # ("Exception ignored in ... __del__") and the run would go on.
+                del child
+            finally:
+                signal.pthread_sigmask(signal.SIG_SETMASK, masked)
+        return self
+
+    def submit(self, *args: Any, **kwargs: Any) -> None:
+        if self._conn is None:
+            self._inline = (args, kwargs)
+            return
+        self._conn.send((args, kwargs))
+
+    def wait(self, timeout_s: float = 120.0) -> None:
+        """Block until the figure is written.
+
+        Raises OSError (errno, reason and file as the worker saw them) when the file could not
+        be written, RuntimeError when drawing failed otherwise or the worker died.
+        """
+        if self._conn is None:
+            if self._inline is not None:
+                plot_report(*self._inline[0], **self._inline[1])
+            return
+        try:
+            if not self._conn.poll(timeout_s):
+                raise RuntimeError(f"the report was not drawn within {timeout_s} s")
+            reply = self._conn.recv()
+        except EOFError:
+            reply = ("error", "the report process ended without drawing", "")
+        finally:
+            self.close()
+        if reply is None:
+            return
+        if reply[0] == "oserror":
+            raise OSError(int(reply[1]), reply[2], reply[3] or None)
+        raise RuntimeError(f"drawing the report failed: {reply[1]}")
+
+    def close(self, *, grace_s: float = 2.0) -> None:
+        """End the worker: ask it to stop, then terminate and, failing that, kill it; always join.
+
+        Idempotent; safe on any exit path, including while the worker is still warming up.
+        """
+        if self._proc is None:
+            return
+        proc, conn = self._proc, self._conn
+        self._proc = self._conn = None
+        if conn is not None:
+            with contextlib.suppress(OSError, ValueError):
+                conn.send(None)
+            conn.close()
+        proc.join(timeout=grace_s)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(timeout=grace_s)
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
+
+    def cancel(self) -> None:
+        """End the worker without drawing (same as :meth:`close`)."""
+        self.close(grace_s=0.5)

@@ -14,7 +14,7 @@ import time
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from npts_roll import model
+from npts_roll.core import model
 from npts_roll.core.integrate import Integrator, IntegratorConfig, simulate
 from npts_roll.core.params import RollParams
 from npts_roll.sim.roadgen import sines_motion

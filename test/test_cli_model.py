@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from npts_roll import model
+from npts_roll.core import model
 from npts_roll.core.integrate import simulate
 from npts_roll.core.params import RollParams
 from npts_roll.tools.settings import save_params

@@ -222,7 +222,7 @@ def test_sigkill_leaves_no_process_and_the_next_run_into_the_same_directory_work
 
 FINALIZER_SCRIPT = """
 import signal, sys, time
-from npts_roll import cli
+from npts_roll.cli import main as cli
 signal.signal(signal.SIGINT, cli._raise_interrupt)
 class Dropped:
     def __del__(self):

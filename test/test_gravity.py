@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from npts_roll import gravity
+from npts_roll.core import gravity
 from npts_roll.core.conditioning import ConditioningConfig
 from npts_roll.core.errors import ParameterError
 from npts_roll.core.frames import rotation_rpy

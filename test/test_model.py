@@ -5,7 +5,7 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy.integrate import solve_ivp
 
-from npts_roll import model
+from npts_roll.core import model
 from npts_roll.core.integrate import ORDER, Integrator, IntegratorConfig, simulate
 from npts_roll.core.params import RollParams
 from npts_roll.sim.roadgen import sines_motion

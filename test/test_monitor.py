@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 from test_node import FS_HZ, PSD_ARGS, START_TIMEOUT_S, T0_NS, Harness, NodeProcess, node_command, samples
 
-from npts_roll import topics
 from npts_roll.core.errors import ParameterError
+from npts_roll.io import topics
 from npts_roll.ros.monitor import MonitorView
 
 BIN = Path(sys.executable).parent

@@ -24,11 +24,11 @@ import pytest
 import yaml
 from numpy.testing import assert_allclose
 
-from npts_roll import topics
 from npts_roll.analysis.monitoring import Monitor
 from npts_roll.core.conditioning import ConditioningConfig
 from npts_roll.core.params import RollParams
 from npts_roll.core.pipeline import Pipeline, Predictions
+from npts_roll.io import topics
 from npts_roll.sim.imu_sim import floor_imu
 from npts_roll.sim.roadgen import sines_motion
 from npts_roll.tools.settings import load_params, save_params

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from npts_roll import model
+from npts_roll.core import model
 from npts_roll.core.conditioning import ConditioningConfig
 from npts_roll.core.errors import ParameterError
 from npts_roll.core.integrate import simulate

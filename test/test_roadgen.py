@@ -10,8 +10,8 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 from scipy import signal
 
-from npts_roll import roadgen as rg
 from npts_roll.core.errors import ParameterError
+from npts_roll.sim import roadgen as rg
 
 # A 13.1 km drive sampled every 0.05 m: 2^18 samples, enough Welch segments that per-bin PSD
 # scatter is ~9 % (see _welch_relative_std) while generation stays ~0.1 s.

@@ -245,3 +245,48 @@ def test_the_husky_replay_says_it_once_on_stderr(tmp_path: Path) -> None:
     if proc.returncode == 0:
         gc = json.loads((tmp_path / "out" / "summary.json").read_text())["gravity_check"]
         assert gc["suggestion"] == {"mount_roll_rad": H, "mount_pitch_rad": 0.0, "mount_yaw_rad": -H}
+
+
+@pytest.mark.parametrize(("magnitude", "hint"), [
+    (1.0, "accelerometer is in g"),  # a CSV in g read as m/s^2
+    (G * G, "m/s^2 read as g"),  # m/s^2 read as g
+    (3.0, "check the accelerometer's unit and scale"),
+])
+def test_a_mean_specific_force_far_from_g_is_a_unit_error_not_ok(magnitude: float, hint: str) -> None:
+    """Upright, but the mean specific force is not about 9.81 m/s^2: every number would be scaled."""
+    check = gravity.check(np.array([0.0, 0.0, magnitude]), ConditioningConfig())
+    assert check.ok is False and check.angle_from_up_deg == 0.0
+    assert f"the mean specific force is {magnitude:.3g} m/s^2, not about g = 9.81 m/s^2" in check.message
+    assert hint in check.message
+
+
+def test_braking_at_0_3_g_is_not_a_unit_error() -> None:
+    # sqrt(0.3^2 + 1) = 1.044: a sustained 0.3 g of braking moves the magnitude by 4.4 %.
+    check = gravity.check(np.array([0.3 * G, 0.0, G]), ConditioningConfig())
+    assert "not about g" not in check.message
+
+
+def test_a_csv_in_g_without_its_unit_warns_on_the_command_line(tmp_path: Path) -> None:
+    """The silent wrong number of a g-unit export read as m/s^2: now one warning says what to give."""
+    rng = np.random.default_rng(4)
+    n = 3000  # 30 s at 100 Hz
+    t = np.arange(n) / 100.0
+    az_g = 1.0 + 0.05 * np.sin(2 * np.pi * 3.0 * t) + 0.005 * rng.standard_normal(n)
+    rows = "\n".join(f"{ti:.3f},0.0,0.0,{a:.6f}" for ti, a in zip(t, az_g, strict=True))
+    csv = tmp_path / "logger.csv"
+    csv.write_text("t,ax,ay,az\n" + rows + "\n")
+    bad = subprocess.run([sys.executable, "-m", "npts_roll.cli.main", "replay", str(csv), "--offline", "--out",
+                          str(tmp_path / "bad"), "--no-plot", "--no-predictions"], capture_output=True, text=True,
+                         timeout=300)
+    assert bad.returncode == 0, bad.stderr
+    assert "accelerometer is in g: give --accel-unit g" in bad.stderr
+    assert json.loads((tmp_path / "bad" / "summary.json").read_text())["gravity_check"]["ok"] is False
+    good = subprocess.run([sys.executable, "-m", "npts_roll.cli.main", "replay", str(csv), "--offline", "--out",
+                           str(tmp_path / "good"), "--no-plot", "--no-predictions", "--accel-unit", "g"],
+                          capture_output=True, text=True, timeout=300)
+    assert good.returncode == 0, good.stderr
+    assert "gravity" not in good.stderr
+    summary = json.loads((tmp_path / "good" / "summary.json").read_text())
+    assert summary["gravity_check"]["ok"] is True
+    # 0.05 g of 3 Hz heave, mean removed: r.m.s. 0.05 * 9.80665 / sqrt(2) = 0.347 m/s^2 (plus the noise).
+    assert summary["floor_vertical_rms_m_s2"] == pytest.approx(0.05 * 9.80665 / math.sqrt(2), rel=0.03)

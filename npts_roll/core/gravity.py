@@ -230,6 +230,26 @@ def _suggest(up_sensor: np.ndarray, cfg: ConditioningConfig, forward_sensor: np.
             "mount_yaw_rad": round(yaw, 4) + 0.0}
 
 
+#: A mean specific force outside this fraction of g is a unit or scale error, not motion: a
+#: sustained 0.3 g of braking or cornering moves it by under 5 %.
+MAGNITUDE_TOLERANCE = 0.25
+
+
+def _scale_note(magnitude_m_s2: float, g_m_s2: float) -> str:
+    """Why a mean specific force of this magnitude cannot be gravity in m/s^2, or ""."""
+    ratio = magnitude_m_s2 / g_m_s2
+    if abs(ratio - 1.0) <= MAGNITUDE_TOLERANCE:
+        return ""
+    if abs(ratio * g_m_s2 - 1.0) <= MAGNITUDE_TOLERANCE:
+        hint = "it looks like the accelerometer is in g: give --accel-unit g for a CSV, or scale the input by 9.81"
+    elif abs(ratio - g_m_s2) <= MAGNITUDE_TOLERANCE * g_m_s2:
+        hint = "it looks like m/s^2 read as g: drop --accel-unit g"
+    else:
+        hint = "check the accelerometer's unit and scale"
+    return (f"the mean specific force is {magnitude_m_s2:.3g} m/s^2, not about g = {g_m_s2:g} m/s^2, so every "
+            f"acceleration is scaled wrong; {hint}")
+
+
 def check(
     up_sensor: np.ndarray,
     cfg: ConditioningConfig,
@@ -251,10 +271,13 @@ def check(
     angle = math.degrees(math.acos(max(-1.0, min(1.0, float(uv[2])))))
     k, sign, _ = _axis_of(u)
     axis = f"{'+' if sign > 0 else '-'}{_AXES[k]}"
-    ok = angle <= MAX_TILT_DEG
     where = (f"gravity is on {axis} of the sensor ({cfg.sensor_frame.upper()}, {magnitude:.2f} m/s^2 mean specific "
              f"force), {angle:.1f} deg from vehicle up with the configured mounting")
-    if ok:
+    scale = _scale_note(magnitude, cfg.g_m_s2)
+    if scale:
+        # A wrong unit scales every number the run gives: no mounting advice can make up for it.
+        return GravityCheck(u_t, uv_t, angle, False, axis, magnitude, f"{where}: {scale}")
+    if angle <= MAX_TILT_DEG:
         return GravityCheck(u_t, uv_t, angle, True, axis, magnitude, where + ": ok")
     suggestion = _suggest(u, cfg, forward_sensor)
     fk, fsign, _ = _axis_of(sensor_to_flu(cfg) @ u)

@@ -35,3 +35,29 @@ def test_the_report_draws_four_panels_with_the_band_shaded(tmp_path: Path) -> No
     image = imread(path)
     # Four 2.6-inch panels and the 1.1-inch box at 100 dpi: 11.5 inches high, 8 wide.
     assert image.shape[:2] == (1150, 800)
+
+
+def _spectra(keys: tuple[str, ...], nyquist_hz: float) -> dict[str, Spectrum]:
+    freq = np.linspace(0.0, nyquist_hz, 257)
+    return {k: Spectrum(freq, 1e-3 + np.exp(-((freq - 8.0) ** 2)), "(m/s^2)^2/Hz", 10, 2 * nyquist_hz, k) for k in keys}
+
+
+def test_each_panel_is_titled_by_its_quantity_and_a_missing_one_says_not_measured() -> None:
+    from npts_roll.tools.report import report_figure
+
+    fig = report_figure(_spectra(("npts_vertical", "patient_vertical", "floor_vertical"), 25.0), band_limit_hz=20.0)
+    titles = [ax.get_title(loc="left") for ax in fig.axes]
+    assert titles == ["(a) NPTS, vertical", "(b) NPTS, roll", "(c) patient, vertical", "(d) floor, vertical (input)"]
+    roll_texts = [t.get_text() for t in fig.axes[1].texts]
+    assert roll_texts == ["not measured"]  # no gyro: the roll panel is empty and says why
+    assert not fig.axes[0].texts
+
+
+def test_a_band_limited_record_is_drawn_to_nyquist_so_the_shaded_band_shows() -> None:
+    from npts_roll.tools.report import report_figure
+
+    keys = ("npts_vertical", "npts_roll", "patient_vertical")
+    # 100 Hz record: band limit 0.4 fs = 40 Hz, Nyquist 50 Hz: the axis reaches 50, 40-50 shaded.
+    assert report_figure(_spectra(keys, 50.0), band_limit_hz=40.0).axes[0].get_xlim() == (0.0, 50.0)
+    # A full-band record keeps the paper's 0-40 Hz view.
+    assert report_figure(_spectra(keys, 250.0), band_limit_hz=80.0).axes[0].get_xlim() == (0.0, 40.0)

@@ -35,6 +35,8 @@ PANELS = (
 )
 #: The input panel, drawn when the floor spectrum is among the predicted ones.
 FLOOR_PANEL = ("floor_vertical", "(d) floor, vertical (input)", "PSD [(m/s$^2$)$^2$/Hz]")
+#: Band limit of a record that covers the whole ISO 2631-1 band [Hz].
+FULL_BAND_LIMIT_HZ = 80.0
 #: Rows of the metrics box: (axis key, label).
 METRIC_ROWS = (("patient_vertical", "patient vertical"), ("patient_lateral", "patient lateral"))
 
@@ -54,7 +56,7 @@ def metrics_text(metrics: Mapping[str, Mapping[str, Any] | None], band_limit_hz:
     if band_limit_hz is None:
         lines.append("band: not evaluated")
     else:
-        full = band_limit_hz >= 80.0
+        full = band_limit_hz >= FULL_BAND_LIMIT_HZ
         lines.append(f"band 0.5-{band_limit_hz:.3g} Hz" + ("" if full else " (band-limited: less than 0.5-80 Hz)"))
     return "\n".join(lines)
 
@@ -73,13 +75,35 @@ def plot_report(
     """PSD panels (the floor's too when given); measured spectra overlaid, a 'before' prediction for fits.
 
     ``metrics`` (summary.json's ``iso2631``) adds the ISO 2631-1 box; ``band_limit_hz`` shades the
-    frequencies above it. The axis ends at ``fmax_hz`` or at Nyquist, whichever is lower.
+    frequencies above it. The axis ends at ``fmax_hz`` or at Nyquist, whichever is lower; for a
+    band-limited record (a slow IMU) at Nyquist (up to 100 Hz), so the shaded band shows.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig = report_figure(predicted, measured, title=title, before=before, fmax_hz=fmax_hz, metrics=metrics,
+                        band_limit_hz=band_limit_hz)
+    out = Path(path)
+    FigureCanvasAgg(fig).print_png(out)
+    return out
+
+
+def report_figure(
+    predicted: dict[str, Spectrum],
+    measured: dict[str, Spectrum] | None = None,
+    *,
+    title: str = "",
+    before: dict[str, Spectrum] | None = None,
+    fmax_hz: float = 40.0,
+    metrics: Mapping[str, Mapping[str, Any] | None] | None = None,
+    band_limit_hz: float | None = None,
+) -> Any:
+    """The matplotlib Figure :func:`plot_report` draws (Agg, no pyplot state)."""
     from matplotlib.figure import Figure
 
     panels = list(PANELS) + ([FLOOR_PANEL] if FLOOR_PANEL[0] in predicted else [])
     nyquist = min((s.freq_hz[-1] for s in predicted.values()), default=fmax_hz)
+    if band_limit_hz is not None and band_limit_hz < FULL_BAND_LIMIT_HZ:
+        fmax_hz = max(fmax_hz, min(float(nyquist), 100.0))
     fmax_hz = min(fmax_hz, float(nyquist))
     box = metrics is not None
     fig = Figure(figsize=(8, 2.6 * len(panels) + (1.1 if box else 0.0)), dpi=100)
@@ -89,8 +113,8 @@ def plot_report(
         if before and key in before:
             curves.append((before[key], dict(color="0.6", lw=1.0, ls="--", label="model, before fit")))
         if key in predicted:
-            label = "floor IMU, conditioned" if key == FLOOR_PANEL[0] else ("model, fitted" if before else "model")
-            curves.append((predicted[key], dict(color="C0", lw=1.4, label=label)))
+            legend = "floor IMU, conditioned" if key == FLOOR_PANEL[0] else ("model, fitted" if before else "model")
+            curves.append((predicted[key], dict(color="C0", lw=1.4, label=legend)))
         if measured and key in measured:
             curves.append((measured[key], dict(color="C3", lw=1.0, alpha=0.8, label="measured")))
         drawn = 0
@@ -112,6 +136,8 @@ def plot_report(
             ax.legend(fontsize=8, loc="upper right")
         elif curves:
             ax.text(0.5, 0.5, "PSD zero everywhere", transform=ax.transAxes, ha="center", va="center")
+        else:  # left out of the spectra: its input channel was not measured (docs/inputs.md)
+            ax.text(0.5, 0.5, "not measured", transform=ax.transAxes, ha="center", va="center", fontsize=12)
     axes[-1].set_xlabel("frequency [Hz]")
     if title:
         fig.suptitle(title, fontsize=11)
@@ -121,9 +147,7 @@ def plot_report(
         fig.text(0.02, 0.01, metrics_text(metrics, band_limit_hz), fontsize=8, family="monospace", va="bottom")
     fig.subplots_adjust(left=0.12, right=0.97, top=1.0 - (0.6 if title else 0.35) / height_in, bottom=bottom,
                         hspace=0.35)
-    out = Path(path)
-    FigureCanvasAgg(fig).print_png(out)
-    return out
+    return fig
 
 
 #: prctl(2) option: the signal the kernel sends this process when its parent dies (linux/prctl.h).

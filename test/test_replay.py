@@ -306,3 +306,16 @@ def test_a_negative_stamp_in_a_bag_is_counted_and_the_replay_completes(tmp_path:
     assert 9.9 < summary["record_duration_s"] < 10.0  # the bad stamp is no time: 4999 intervals of 2 ms
     with open_bag(out / "predictions.mcap") as pred:
         assert pred.topic_message_counts() == {"/npts/accel": 4999, "/patient/accel": 4999, "/npts/state": 4999}
+
+
+@pytest.mark.parametrize("option", [["--resample", "100"], ["--out", "DIR"], ["--no-plot"], ["--no-predictions"],
+                                    ["--sample-rate", "50"], ["--accel-unit", "g"], ["--gyro-unit", "deg/s"]])
+def test_offline_only_options_are_refused_live_in_one_line(option: list[str], tmp_path: Path) -> None:
+    """Played live, these would be ignored without a word: the run would not be the one asked for."""
+    args = [str(tmp_path / "o") if a == "DIR" else a for a in option]
+    out = cli("replay", str(BUNDLED), *args)
+    assert out.returncode == 2
+    assert out.stderr.splitlines() == [
+        f"npts-roll replay: error: {option[0]} applies with --offline only; add --offline, or leave it out to play "
+        "the bag live"]
+    assert not (tmp_path / "o").exists()

@@ -46,6 +46,18 @@ def run_replay(args: argparse.Namespace) -> int:
         if given:
             raise ParameterError(f"{given[0]} applies with --offline; live, the running roll_node takes its "
                                  "settings from its own --params-file")
+        # Options that only the offline run reads: silently playing without them would be a run
+        # other than the one asked for.
+        offline_only = [opt for opt, value in (("--out", args.out), ("--resample", args.resample),
+                                               ("--no-predictions", args.no_predictions or None),
+                                               ("--no-plot", args.no_plot or None),
+                                               ("--sample-rate", args.sample_rate),
+                                               ("--accel-unit", None if args.accel_unit == "m/s^2" else args.accel_unit),
+                                               ("--gyro-unit", None if args.gyro_unit == "rad/s" else args.gyro_unit))
+                        if value is not None]
+        if offline_only:
+            raise ParameterError(f"{offline_only[0]} applies with --offline only; add --offline, or leave it out "
+                                 "to play the bag live")
         from ..ros.player import run_live
 
         return run_live(args)

@@ -8,7 +8,7 @@ from scipy.integrate import solve_ivp
 from npts_roll import model
 from npts_roll.core.integrate import ORDER, Integrator, IntegratorConfig, simulate
 from npts_roll.core.params import RollParams
-from npts_roll.sim.roadgen import sines_motion
+from npts_roll.sim.floor import sines_motion
 
 P = RollParams()
 

@@ -10,8 +10,8 @@ from npts_roll.core.errors import ParameterError
 from npts_roll.core.integrate import simulate
 from npts_roll.core.params import RollParams
 from npts_roll.core.pipeline import Pipeline
+from npts_roll.sim.floor import sines_motion
 from npts_roll.sim.imu_sim import ImuNoise, floor_imu
-from npts_roll.sim.roadgen import sines_motion
 
 P = RollParams()
 T0_NS = 1_700_000_000_000_000_000

@@ -38,7 +38,9 @@ from ..io.bags import write_bag
 from ..io.cdr import ImuBatch, encode_imu_batch
 from ..io.csvio import CsvOptions
 from ..sim.imu_sim import ImuNoise, add_noise, body_imus, floor_imu
-from ..sim.roadgen import MountPoint, RoadSpec, VehicleParams, road_floor_motion
+from ..sim.road import RoadSpec
+from ..sim.roadgen import road_floor_motion
+from ..sim.vehicle import MountPoint, VehicleParams
 
 FLOOR_TOPIC = "/floor/imu"
 NPTS_TOPIC = "/npts/imu"

@@ -28,6 +28,22 @@ from ..core.errors import ParameterError
 #: Node name, also the key of its block in a ``--params-file`` (same as params.NODE_NAME).
 NODE_NAME: Final = "roll_node"
 
+
+def join_namespace(namespace: str, name: str) -> str:
+    """Fully qualified name of ``name`` in ``namespace``, as rcl resolves a relative name.
+
+    An absolute ``name`` (leading ``/``) is returned as given; a relative one is put under the
+    namespace, whose empty tokens are dropped: ``""`` and ``"/"`` are the root, ``"ns"``,
+    ``"/ns"`` and ``"/ns/"`` are all ``/ns`` (ROS 2 design, "Topic and Service name mapping to
+    DDS": a namespace is a fully qualified name, a relative name is appended to it). The one
+    place that joins names, for the monitor, the player's recorder and the params-file matcher.
+    """
+    if not name.strip("/"):
+        raise ParameterError(f"cannot join an empty name to namespace {namespace!r}")
+    if name.startswith("/"):
+        return name
+    return "/" + "/".join([*(t for t in namespace.split("/") if t), name])
+
 IMU: Final = "floor/imu"
 NPTS_ACCEL: Final = "npts/accel"
 PATIENT_ACCEL: Final = "patient/accel"

@@ -30,8 +30,8 @@ class MonitorView:
     """The latest message of each topic, decoded; :meth:`report` formats it."""
 
     def __init__(self, namespace: str = "") -> None:
-        ns = namespace.strip("/")
-        self.diagnostic_name = topics.diagnostic_name(f"{ns}/{topics.NODE_NAME}" if ns else topics.NODE_NAME)
+        # The node names its entry after its fully qualified name without the leading slash.
+        self.diagnostic_name = topics.diagnostic_name(topics.join_namespace(namespace, topics.NODE_NAME).lstrip("/"))
         self.psd: dict[str, topics.DecodedPsd] = {}
         self.metrics: dict[str, float] = {}
         self.diag_level: int | None = None

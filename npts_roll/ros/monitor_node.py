@@ -21,15 +21,9 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from ..io import topics
+from ..io.topics import join_namespace
 from .monitor import MonitorView
 from .node import NS_PER_S
-
-
-def _join(namespace: str, name: str) -> str:
-    if name.startswith("/"):
-        return name
-    ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
-    return f"{ns}/{name}"
 
 
 class MonitorNode(Node):
@@ -41,11 +35,11 @@ class MonitorNode(Node):
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
         # Per-sample outputs are read best effort: a slow terminal must not slow the node down.
-        self.create_subscription(AccelStamped, _join(namespace, topics.PATIENT_ACCEL), self._on_accel,
+        self.create_subscription(AccelStamped, join_namespace(namespace, topics.PATIENT_ACCEL), self._on_accel,
                                  qos_profile_sensor_data)
         for key, topic in topics.PSD_TOPICS.items():
-            self.create_subscription(Float64MultiArray, _join(namespace, topic), self._psd_callback(key), latched)
-        self.create_subscription(JointState, _join(namespace, topics.VIBRATION_PATIENT), self._on_metrics, latched)
+            self.create_subscription(Float64MultiArray, join_namespace(namespace, topic), self._psd_callback(key), latched)
+        self.create_subscription(JointState, join_namespace(namespace, topics.VIBRATION_PATIENT), self._on_metrics, latched)
         self.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, self._on_diagnostics, reliable)
 
     def _on_accel(self, msg: AccelStamped) -> None:

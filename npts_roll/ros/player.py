@@ -315,9 +315,8 @@ def run_live(args: argparse.Namespace) -> int:
     recorded_names: list[str] = []
     if args.record:
         sink = write_bag(args.record, storage="mcap", custom_data={"npts_roll.recorded_from": str(args.bag)})
-        ns = args.namespace.rstrip("/")
         for rel, ty in RECORD_TOPICS.items():
-            name = rel if rel.startswith("/") else f"{ns}/{rel}" if ns else f"/{rel}"
+            name = topics.join_namespace(args.namespace, rel)
             sink.add_topic(name, ty)
             recorded_names.append(name)
 

@@ -445,7 +445,7 @@ def _matches_node(key: str, node_name: str = NODE_NAME, namespace: str | None = 
     regex = ""
     for p in parts:
         regex += "(/[^/]+)*" if p == "**" else "/[^/]+" if p == "*" else "/" + re.escape(p)
-    fqn = "/".join(["", *[t for t in namespace.split("/") if t], node_name])
+    fqn = topics.join_namespace(namespace, node_name)
     return re.fullmatch(regex, fqn) is not None
 
 
@@ -563,7 +563,7 @@ def load_values(path: str | Path, *, node_name: str = NODE_NAME, namespace: str 
             hint = f"; did you mean {node_name} instead of {guess[0]}?"
         elif guess:
             hint = f"; /**/{node_name}: addresses it in any namespace"
-        target = node_name if namespace is None else "/".join(["", *[t for t in namespace.split("/") if t], node_name])
+        target = node_name if namespace is None else topics.join_namespace(namespace, node_name)
         raise ParameterError(f"{path}: no parameters for {target} (the file addresses {', '.join(names)}){hint}")
     return values
 

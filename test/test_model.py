@@ -5,7 +5,8 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy.integrate import solve_ivp
 
-from npts_roll import model
+from npts_roll.core import model
+from npts_roll.core.errors import ParameterError
 from npts_roll.core.integrate import ORDER, Integrator, IntegratorConfig, simulate
 from npts_roll.core.params import RollParams
 from npts_roll.sim.floor import sines_motion
@@ -164,3 +165,20 @@ def test_transmissibility_tends_to_one_at_low_frequency() -> None:
     h = model.transmissibility(P, np.array([0.05]))
     for key in ("npts_vertical", "patient_vertical", "npts_roll"):
         assert h[key][0] == pytest.approx(1.0, abs=2e-3)
+
+
+def test_relative_state_is_the_deflection_of_the_absolute_one() -> None:
+    # The two forms name x[0] differently because it is a different quantity: q1 (absolute) and
+    # s = q1 - z (deflection from the floor pivot); x[3] likewise q1d and sd = q1d - zd.
+    assert model.state_names(model.ABSOLUTE) == ("q1", "q2", "q3", "q1d", "q2d", "q3d")
+    assert model.state_names(model.RELATIVE) == ("s", "q2", "q3", "sd", "q2d", "q3d")
+    with pytest.raises(ParameterError, match="ABSOLUTE"):
+        model.state_names(2)
+    t = np.arange(0.0, 3.0, 2.5e-4)
+    w = sine_inputs(t, seed=8)
+    a = simulate(P, t, w, IntegratorConfig(dt_s=2.5e-4), form=model.ABSOLUTE).states
+    r = simulate(P, t, w, IntegratorConfig(dt_s=2.5e-4), form=model.RELATIVE).states
+    dyn = a[:, 0] - w[:, 0] - np.mean(a[:, 0] - w[:, 0])
+    # Same O((w h)^2) interpolation difference as the outputs above, relative to the motion.
+    assert_allclose(r[:, 0], a[:, 0] - w[:, 0], atol=1e-4 * np.sqrt(np.mean(dyn**2)))
+    assert_allclose(r[:, 3], a[:, 3] - w[:, 1], atol=1e-4 * np.sqrt(np.mean((a[:, 3] - w[:, 1]) ** 2)))

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from npts_roll import model
+from npts_roll.core import model
 from npts_roll.core.conditioning import ConditioningConfig
 from npts_roll.core.errors import ParameterError
 from npts_roll.core.integrate import simulate
@@ -200,3 +200,31 @@ def test_a_stamp_before_the_epoch_is_rejected_as_bad_stamp_and_the_stream_goes_o
 
 def test_the_rejection_causes_are_named_in_the_counters() -> None:
     assert set(Pipeline(P).counters.rejected) == {"nonfinite", "saturated", "duplicate", "out_of_order", "bad_stamp"}
+
+
+def test_published_state_is_the_deflection_from_the_floor_not_the_absolute_q1() -> None:
+    # npts/state's "q1" and Predictions.deflection_m are s = q1 - z (model.RELATIVE_STATE_NAMES),
+    # checked against the ABSOLUTE form, whose x[0] is the absolute q1 and x[3] q1d.
+    fs_hz = 1000.0
+    t = np.arange(0.0, 15.0, 1 / fs_hz)
+    w = sines_1_40_hz(t)
+    absolute = simulate(P, t, w, form=model.ABSOLUTE).states
+    cfg = ConditioningConfig()
+    acc, gyro = floor_imu(w[:, 2], w[:, 3], w[:, 4], w[:, 5], cfg)
+    _, pred = Pipeline(P, conditioning=cfg).push_batch(T0_NS + np.round(t * 1e9).astype(np.int64), acc, gyro)
+    settled = t > 5.0
+    s_ref = absolute[:, 0] - w[:, 0]  # q1 - z
+    sd_ref = absolute[:, 3] - w[:, 1]  # q1d - zd
+    assert np.array_equal(pred.deflection_m, pred.state[:, 0])
+    assert np.array_equal(pred.deflection_rate_m_s, pred.state[:, 3])
+    # Static sag under gravity, (M + m) g / 2K down (row 1 of Eq. 25 at rest, g along SAE z):
+    sag_m = (P.M_kg + P.m_kg) * P.g_m_s2 / (2.0 * P.K_n_per_m)
+    assert np.mean(pred.deflection_m[settled]) == pytest.approx(sag_m, rel=0.02)
+    # The motion about it: within the pipeline's 3 % against the exact deflection ...
+    dyn = pred.deflection_m[settled] - np.mean(pred.deflection_m[settled])
+    dyn_ref = s_ref[settled] - np.mean(s_ref[settled])
+    assert rel_rms(dyn, dyn_ref) < 0.03
+    assert rel_rms(pred.deflection_rate_m_s[settled], sd_ref[settled]) < 0.03
+    # ... and nowhere near the absolute q1, whose floor heave (7.6 mm at 1 Hz) dwarfs the deflection.
+    q1_dyn = absolute[settled, 0] - np.mean(absolute[settled, 0])
+    assert rel_rms(dyn, q1_dyn) > 0.5

@@ -167,7 +167,7 @@ class BatchResult:
     """Batch integration at the input sample times."""
 
     t_s: np.ndarray
-    #: (N, 6) states, see :data:`npts_roll.core.model.STATE_NAMES` (form as requested).
+    #: (N, 6) states in the requested form, named by :func:`npts_roll.core.model.state_names`.
     states: np.ndarray
     #: (N, 8) outputs, see :data:`npts_roll.core.model.OUTPUT_NAMES`.
     outputs: np.ndarray

@@ -14,8 +14,11 @@ floor heave (positive down) and its rate and acceleration, floor sway accelerati
 right), floor roll angle and rate. Two equivalent forms share one right-hand side:
 
 * ``ABSOLUTE`` (the paper's form): ``x[0] = q1``, ``x[3] = q1d``; needs z and zd, not zdd.
+  Entries named by :data:`STATE_NAMES`.
 * ``RELATIVE``: ``x[0] = s = q1 - z``, ``x[3] = sd = q1d - zd``; needs zdd, not z or zd. This is
-  what a floor accelerometer can drive without integrating it twice (``docs/model.md``).
+  what a floor accelerometer can drive without integrating it twice (``docs/model.md``). Entries
+  named by :data:`RELATIVE_STATE_NAMES`: s is the NPTS *deflection* from the floor pivot, a
+  different quantity from the absolute q1, and it is what the pipeline carries and publishes.
 
 Every correction to the printed equations is listed, with the step that justifies it, in
 ``docs/model.md``. In short: the lever arms and relative velocities are measured from the floor
@@ -37,8 +40,21 @@ from .params import RollParams
 ABSOLUTE = 0
 RELATIVE = 1
 
-#: Names of the state vector entries, in order.
+#: Names of the state vector entries of the ABSOLUTE form, in order: q1 is the absolute vertical
+#: position of the NPTS centre of mass (SAE, down positive) [m].
 STATE_NAMES = ("q1", "q2", "q3", "q1d", "q2d", "q3d")
+#: Names of the state vector entries of the RELATIVE form, in order: s = q1 - z is the NPTS
+#: deflection from the floor pivot (down positive) [m], sd = q1d - zd its rate [m/s].
+RELATIVE_STATE_NAMES = ("s", "q2", "q3", "sd", "q2d", "q3d")
+
+
+def state_names(form: int) -> tuple[str, ...]:
+    """The state entry names of ``form`` (:data:`ABSOLUTE` or :data:`RELATIVE`)."""
+    if form == ABSOLUTE:
+        return STATE_NAMES
+    if form == RELATIVE:
+        return RELATIVE_STATE_NAMES
+    raise ParameterError(f"form must be ABSOLUTE ({ABSOLUTE}) or RELATIVE ({RELATIVE}), got {form!r}")
 #: Names of the input vector entries, in order.
 INPUT_NAMES = ("z", "zd", "zdd", "ydd", "theta", "thetad")
 #: Names of :func:`outputs` entries, in order.

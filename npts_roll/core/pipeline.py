@@ -57,7 +57,7 @@ from .model import RELATIVE, equilibrium_into, outputs
 from .params import RollParams
 
 # Columns of the kernel's per-sample float output.
-COL_Q = slice(0, 6)  # state [s, q2, q3, sd, q2d, q3d]: q1 here is the deflection from the floor
+COL_Q = slice(0, 6)  # relative-form state, model.RELATIVE_STATE_NAMES: s = q1 - z, the deflection
 COL_Y = slice(6, 14)  # model.OUTPUT_NAMES, SAE
 COL_W = slice(14, 18)  # inputs [zdd, ydd, theta, thetad], SAE
 N_COLS = 18
@@ -234,13 +234,25 @@ class Predictions:
     patient_vertical_m_s2: np.ndarray
     patient_lateral_m_s2: np.ndarray
     floor_vertical_m_s2: np.ndarray
-    #: Model state [q1, q2, q3, q1d, q2d, q3d], SAE; q1 is the NPTS deflection from the floor.
+    #: Relative-form model state [s, q2, q3, sd, q2d, q3d] (:data:`~npts_roll.core.model.RELATIVE_STATE_NAMES`),
+    #: SAE, as published on ``npts/state``: s = q1 - z is the NPTS deflection from the floor pivot
+    #: (not the model's absolute q1, which no floor accelerometer can observe), sd its rate.
     state: np.ndarray
     #: Raw kernel rows (state, SAE outputs, inputs), for tools that want everything.
     raw: np.ndarray
 
     def __len__(self) -> int:
         return int(self.stamp_ns.shape[0])
+
+    @property
+    def deflection_m(self) -> np.ndarray:
+        """NPTS deflection from the floor pivot, s = q1 - z, SAE (down positive) [m]."""
+        return self.state[:, 0]
+
+    @property
+    def deflection_rate_m_s(self) -> np.ndarray:
+        """Its rate, sd = q1d - zd, SAE (down positive) [m/s]."""
+        return self.state[:, 3]
 
     @classmethod
     def from_rows(cls, stamp_ns: np.ndarray, status: np.ndarray, rows: np.ndarray) -> Predictions:

@@ -77,7 +77,9 @@ TYPES: Final[Mapping[str, str]] = {
     DIAGNOSTICS: DIAGNOSTICS_TYPE,
 }
 
-#: ``npts/state`` joint names; position = (q1, q2, q3), velocity = their rates (model.py, SAE).
+#: ``npts/state`` joint names, kept for the layout. Position = (s, q2, q3) of the model's relative form
+#: (``model.RELATIVE_STATE_NAMES``, SAE): under "q1" is s = q1 - z, the NPTS deflection from the floor
+#: pivot, not the absolute q1; velocity = their rates.
 STATE_JOINTS: Final = ("q1", "q2", "q3")
 
 #: Frame ids by default (parameters ``npts_frame_id``, ``patient_frame_id``).

@@ -49,6 +49,7 @@ from ..core.integrate import IntegratorConfig
 from ..core.model import modes
 from ..core.params import RollParams
 from ..core.pipeline import Pipeline
+from ..core.rate import estimate_rate_hz
 from .monitoring import prediction_spectra
 from .spectra import Spectrum, WelchConfig, welch
 
@@ -249,7 +250,9 @@ class SpectralFit:
             raise FitError("the fit needs a measured NPTS IMU and/or a patient IMU besides the floor IMU")
         fs = self.config.fs_fit_hz
         f_stamps, f_acc, f_gyro = _clean(floor, "floor IMU")
-        fs_in = 1e9 / float(np.median(np.diff(f_stamps)))
+        # The rate of the samples, not of the typical interval: a skewed jitter moves the median
+        # (core/rate.py), and the grid and the decimation factor below need the true rate.
+        fs_in = estimate_rate_hz(f_stamps).rate_hz
         if fs_in < 2.2 * self.config.band_hz[1]:
             raise FitError(f"floor IMU at {fs_in:.0f} Hz cannot resolve the band up to {self.config.band_hz[1]} Hz")
         # Common uniform grid at the input rate over the span all streams cover.

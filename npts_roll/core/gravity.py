@@ -24,6 +24,7 @@ import numpy as np
 
 from .conditioning import LEVEL_MAX_TILT_DEG, ConditioningConfig
 from .frames import FLU_TO_SAE, rotation_rpy
+from .rate import estimate_rate_hz
 
 #: Angle between measured and vehicle up beyond which the mounting is reported as wrong [deg].
 #: The same as the largest tilt levelling removes: below it a tilt is levelled, above it the
@@ -137,11 +138,9 @@ def forward_from_turns(
     t, a, w = t[ok], a[ok], w[ok]
     if t.shape[0] < 16 or (t.max() - t.min()) * 1e-9 < TURN_MIN_S:
         return None
-    steps = np.diff(t)
-    steps = steps[steps > 0]
-    if steps.size == 0:
+    if not np.any(np.diff(t) > 0):
         return None
-    fs_hz = 1e9 / float(np.median(steps))
+    fs_hz = estimate_rate_hz(t).rate_hz  # the filter's design rate: that of the samples (rate.py)
     if fs_hz < 4.0 * TURN_LOWPASS_HZ:
         return None
     s = sensor_to_flu(cfg)

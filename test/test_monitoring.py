@@ -98,3 +98,38 @@ def test_below_20_hz_the_spectra_go_on_and_the_metrics_say_why_they_are_off() ->
     assert mon.band_limit_hz is None and "20 Hz minimum" in mon.exposure_note
     spectrum = mon.spectra()["floor_vertical"]
     assert spectrum is not None and spectrum.freq_hz[-1] == pytest.approx(5.0, rel=1e-12)
+
+
+def test_replay_exposure_is_the_monitors_fed_in_chunks() -> None:
+    # One exposure path: the node's Monitor, fed chunk by chunk across a model restart, and the
+    # offline replay's _exposure, fed the whole record, give the same metrics.
+    from dataclasses import asdict
+
+    from npts_roll.tools.replay import _exposure
+
+    pred = predictions(fs_hz=500.0, seconds=30.0, gap_at_s=12.0)
+    mon = Monitor(fs_hz=500.0, exposure_duration_s=3600.0)
+    for lo in range(0, len(pred), 613):
+        mon.push(type(pred).from_rows(pred.stamp_ns[lo:lo + 613], pred.status[lo:lo + 613], pred.raw[lo:lo + 613]))
+    offline, band_hz = _exposure(pred, 500.0, 500.0, 3600.0)
+    assert band_hz == 80.0 and mon.band_limit_hz == 80.0  # ISO 2631-1's 0.5-80 Hz from 200 Hz up
+    for axis, live in mon.exposure().items():
+        row = offline[axis]
+        assert live is not None and row is not None
+        for key, value in asdict(live).items():
+            if isinstance(value, float):
+                assert row[key] == pytest.approx(value, rel=1e-12, abs=1e-15), (axis, key)
+            else:  # the weighting's name, flags
+                assert row[key] == value, (axis, key)
+    # The 8.2 Hz heave shows in the vertical dose, not in the lateral one (3 Hz sway, smaller).
+    assert offline["patient_vertical"]["a_w_rms_m_s2"] > 2.0 * offline["patient_lateral"]["a_w_rms_m_s2"]  # type: ignore[operator]
+
+
+def test_exposure_below_the_iso_minimum_rate_says_why_and_has_no_metrics() -> None:
+    from npts_roll.analysis.monitoring import EXPOSURES, Exposure
+
+    pred = predictions(fs_hz=15.0, seconds=30.0)
+    exposure = Exposure(15.0)
+    exposure.push(pred)
+    assert exposure.metrics() == dict.fromkeys(EXPOSURES)
+    assert exposure.band_limit_hz is None and "20 Hz minimum" in exposure.note

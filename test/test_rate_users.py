@@ -47,7 +47,7 @@ def test_fit_refuses_a_floor_imu_whose_true_rate_cannot_resolve_the_band() -> No
     # median interval would claim 100 Hz and let it through.
     stamps = skewed_stamps(10.0, 30.0, 3001)
     rng = np.random.default_rng(0)
-    acc = rng.normal(0.0, 0.1, (stamps.size, 3)) + [0.0, 0.0, 9.81]
+    acc = rng.normal(0.0, 0.1, (stamps.size, 3)) + np.array([0.0, 0.0, 9.81])
     gyro = rng.normal(0.0, 0.01, (stamps.size, 3))
     floor = Series(stamps, acc, gyro)
     with pytest.raises(FitError, match=r"floor IMU at 60 Hz cannot resolve the band up to 30"):

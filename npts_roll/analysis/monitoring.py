@@ -1,7 +1,10 @@
 """Rolling spectra and ISO 2631-1 exposure on top of the pipeline's predictions.
 
-One :class:`Monitor` serves the node (published from a timer) and the offline replay (read once
-at the end), so both report the same numbers. Spectra use the paper's Welch settings by default
+The node's :class:`Monitor` (published from a timer) and the offline replay compute the ISO 2631-1
+exposure through one :class:`Exposure` (the meters of :data:`EXPOSURES`, fed the predictions),
+so both report the same numbers: the Monitor feeds it chunk by chunk, the replay the whole
+record at once. The spectra differ on purpose: the Monitor keeps rolling ones over a sliding
+window, the replay takes whole-record Welch PSDs (:func:`prediction_spectra`). Spectra use the paper's Welch settings by default
 (``WelchConfig.matlab``: 1000-point symmetric Hamming segments, 50 % overlap, nfft 1024), over a
 sliding window of ``n_segments`` segments, shortened by the same rule as offline
 (:func:`~npts_roll.analysis.spectra.adapt_welch`) for a record of :data:`LIVE_RECORD_S` seconds: at 30 Hz
@@ -63,6 +66,44 @@ RATE_ESTIMATE_SAMPLES = 64
 LIVE_RECORD_S = 60.0
 
 
+class Exposure:
+    """ISO 2631-1 exposure of the axes of :data:`EXPOSURES` at ``fs_hz``, fed predictions in order.
+
+    Below the ISO 2631-1 minimum rate there are no meters: :attr:`note` says why, :meth:`metrics`
+    gives None per axis and :attr:`band_limit_hz` None. The exposure accumulates across model
+    restarts: it is the patient's dose.
+    """
+
+    def __init__(self, fs_hz: float, *, exposure_duration_s: float | None = None) -> None:
+        #: Why there are no meters (a rate below the ISO 2631-1 minimum), else "".
+        self.note = ""
+        self._meters: dict[str, ExposureMeter] = {}
+        try:
+            self._meters = {
+                name: ExposureMeter(fs_hz, weighting, exposure_duration_s=exposure_duration_s)
+                for name, (_, weighting) in EXPOSURES.items()
+            }
+        except ParameterError as exc:  # below 20 Hz: spectra yes, ISO 2631-1 metrics no
+            self.note = str(exc)
+
+    @property
+    def band_limit_hz(self) -> float | None:
+        """Top of the band the weighted exposure covers [Hz] (80 from 200 Hz up); None without meters."""
+        return min((m.band_limit_hz for m in self._meters.values()), default=None)
+
+    def push(self, pred: Predictions) -> None:
+        for name, meter in self._meters.items():
+            meter.push(getattr(pred, EXPOSURES[name][0]))
+
+    def reset(self) -> None:
+        for meter in self._meters.values():
+            meter.reset()
+
+    def metrics(self) -> dict[str, ExposureMetrics | None]:
+        """Metrics per axis; None before the first sample, or when the rate is too low to weight."""
+        return {name: (self._meters[name].metrics if name in self._meters else None) for name in EXPOSURES}
+
+
 class Monitor:
     """Feed it answered predictions in order; read spectra and exposure metrics at any time."""
 
@@ -80,13 +121,11 @@ class Monitor:
         self._n_segments = n_segments
         self._exposure_duration_s = exposure_duration_s
         self._pending: list[Predictions] = []
-        #: Why there are no exposure meters (a rate below the ISO 2631-1 minimum), else "".
-        self.exposure_note = ""
         self._fs_hz: float | None = None
         self._rate: RateEstimate | None = None
         self._choice: WelchChoice | None = None
         self._rolling: dict[str, RollingWelch] = {}
-        self._meters: dict[str, ExposureMeter] = {}
+        self._exposure: Exposure | None = None
         if fs_hz is not None:
             self._configure(float(fs_hz))
 
@@ -112,7 +151,12 @@ class Monitor:
     @property
     def band_limit_hz(self) -> float | None:
         """Top of the band the weighted exposure covers [Hz] (80 from 200 Hz up); None before the rate."""
-        return min((m.band_limit_hz for m in self._meters.values()), default=None)
+        return self._exposure.band_limit_hz if self._exposure is not None else None
+
+    @property
+    def exposure_note(self) -> str:
+        """Why there are no exposure metrics (a rate below the ISO 2631-1 minimum), else ""."""
+        return self._exposure.note if self._exposure is not None else ""
 
     def _configure(self, fs_hz: float) -> None:
         if self._welch_template is not None:
@@ -123,22 +167,14 @@ class Monitor:
         config = self._choice.config
         self._fs_hz = fs_hz
         self._rolling = {name: RollingWelch(config, units=units, label=name) for name, (_, units) in SPECTRA.items()}
-        try:
-            self._meters = {
-                name: ExposureMeter(fs_hz, weighting, exposure_duration_s=self._exposure_duration_s)
-                for name, (_, weighting) in EXPOSURES.items()
-            }
-            self.exposure_note = ""
-        except ParameterError as exc:  # below 20 Hz: spectra yes, ISO 2631-1 metrics no
-            self._meters = {}
-            self.exposure_note = str(exc)
+        self._exposure = Exposure(fs_hz, exposure_duration_s=self._exposure_duration_s)
 
     def reset(self) -> None:
         """Forget spectra and exposure (a new recording)."""
         for rolling in self._rolling.values():
             rolling.reset()
-        for meter in self._meters.values():
-            meter.reset()
+        if self._exposure is not None:
+            self._exposure.reset()
 
     def push(self, pred: Predictions) -> None:
         if len(pred) == 0:
@@ -170,8 +206,8 @@ class Monitor:
                     rolling.reset()
             for name, (attr, _) in SPECTRA.items():
                 self._rolling[name].push(getattr(pred, attr)[lo:hi])
-        for name, meter in self._meters.items():
-            meter.push(getattr(pred, EXPOSURES[name][0]))
+        if self._exposure is not None:
+            self._exposure.push(pred)
 
     def spectra(self) -> dict[str, Spectrum | None]:
         if not self._rolling:
@@ -180,4 +216,4 @@ class Monitor:
 
     def exposure(self) -> dict[str, ExposureMetrics | None]:
         """Metrics per axis; None before the first sample, or when the rate is too low to weight."""
-        return {name: (self._meters[name].metrics if name in self._meters else None) for name in EXPOSURES}
+        return self._exposure.metrics() if self._exposure is not None else dict.fromkeys(EXPOSURES)

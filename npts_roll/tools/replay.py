@@ -42,8 +42,8 @@ from warnings import catch_warnings, simplefilter
 import numpy as np
 
 from ..analysis.identify import body_spectra
-from ..analysis.iso2631 import FULL_BAND_FS_HZ, ISO_BAND_HZ, MIN_FS_HZ, ExposureMeter, band_limit_hz
-from ..analysis.monitoring import EXPOSURES, prediction_spectra
+from ..analysis.iso2631 import FULL_BAND_FS_HZ, ISO_BAND_HZ, MIN_FS_HZ, band_limit_hz
+from ..analysis.monitoring import EXPOSURES, Exposure, prediction_spectra
 from ..analysis.spectra import Spectrum, adapt_welch
 from ..core.conditioning import ACCEPTED, ConditioningConfig
 from ..core.errors import BagError, InputDataError, NptsRollError, OutputError, ParameterError
@@ -418,16 +418,19 @@ def _offline(
 def _exposure(
     pred: Predictions, fs_hz: float, sensor_fs_hz: float, exposure_duration_s: float | None = None
 ) -> tuple[dict[str, dict[str, object] | None], float | None]:
-    """ISO 2631-1 metrics per axis and the band they cover (None, None below MIN_FS_HZ)."""
+    """ISO 2631-1 metrics per axis and the band they cover (None, None below MIN_FS_HZ).
+
+    Computed on the node's own path (:class:`~npts_roll.analysis.monitoring.Exposure`), fed the
+    whole record; the band is the narrower of the model rate's and the sensor's.
+    """
     out: dict[str, dict[str, object] | None] = {}
     try:
         band_hz = min(band_limit_hz(fs_hz), band_limit_hz(sensor_fs_hz))
     except ParameterError:
         return dict.fromkeys(EXPOSURES), None
-    for name, (attr, weighting) in EXPOSURES.items():
-        meter = ExposureMeter(fs_hz, weighting, exposure_duration_s=exposure_duration_s)
-        meter.push(getattr(pred, attr))
-        metrics = meter.metrics
+    exposure = Exposure(fs_hz, exposure_duration_s=exposure_duration_s)
+    exposure.push(pred)
+    for name, metrics in exposure.metrics().items():
         if metrics is None:
             out[name] = None
             continue

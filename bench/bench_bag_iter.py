@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from npts_roll import bags, cdr
+from npts_roll.io import bags, cdr
 
 IMU = "sensor_msgs/msg/Imu"
 

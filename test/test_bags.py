@@ -11,8 +11,8 @@ import pytest
 import yaml
 from numpy.testing import assert_array_equal
 
-from npts_roll import bags, cdr
 from npts_roll.core.errors import BagError
+from npts_roll.io import bags, cdr
 from npts_roll.io.cdr import ImuBatch
 
 if TYPE_CHECKING:

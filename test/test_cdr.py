@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_array_equal
 
-from npts_roll import cdr
 from npts_roll.core.errors import BagError
+from npts_roll.io import cdr
 from npts_roll.io.cdr import ImuBatch
 
 if TYPE_CHECKING:

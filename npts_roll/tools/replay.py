@@ -55,7 +55,7 @@ from ..core.pipeline import Predictions
 from ..core.rate import estimate_rate_hz
 from ..io import topics
 from ..io.bags import BagSource, ImuRead, find_imu_topic, open_bag, read_imu, write_bag
-from ..io.cdr import ImuBatch, encode_accel_stamped_batch, encode_joint_state_batch
+from ..io.cdr import ImuBatch, pack_accel_stamped, pack_joint_state
 from ..io.csvio import CsvOptions, is_csv
 from ..io.resample import ResampleInfo, resample_imu
 from .report import ReportWorker
@@ -81,13 +81,14 @@ def write_predictions(
     with write_bag(path, storage="mcap", custom_data={"npts_roll.offline_replay": "true"}) as sink:
         for topic, msgtype in OUTPUT_TOPICS.items():
             sink.add_topic(topic, msgtype)
+        # Packed encoders: one buffer per topic, no Python object per message.
         sink.write_raw_batch("/npts/accel", pred.stamp_ns,
-                             encode_accel_stamped_batch(pred.stamp_ns, npts_frame, npts_lin, npts_ang))
+                             pack_accel_stamped(pred.stamp_ns, npts_frame, npts_lin, npts_ang))
         sink.write_raw_batch("/patient/accel", pred.stamp_ns,
-                             encode_accel_stamped_batch(pred.stamp_ns, patient_frame, pat_lin, np.zeros((n, 3))))
+                             pack_accel_stamped(pred.stamp_ns, patient_frame, pat_lin, np.zeros((n, 3))))
         sink.write_raw_batch("/npts/state", pred.stamp_ns,
-                             encode_joint_state_batch(pred.stamp_ns, npts_frame, list(topics.STATE_JOINTS),
-                                                      pred.state[:, :3], pred.state[:, 3:]))
+                             pack_joint_state(pred.stamp_ns, npts_frame, list(topics.STATE_JOINTS),
+                                              pred.state[:, :3], pred.state[:, 3:]))
     return 3 * n
 
 

@@ -1,0 +1,41 @@
+"""Whether the fast bag paths that reach into rosbags' internals may run.
+
+:mod:`npts_roll.io.mcap_read` (the mcap chunk scanner) and :mod:`npts_roll.io.mcap_write` (the
+batch mcap writer) use attributes and classes of rosbags that are not its public API
+(``McapReader.bio``/``chunks``, ``McapWriter.chunk``/``close_chunk``, ``Sqlite3Writer.cursor``).
+They were written against, and are tested on, one rosbags release; on any other release the
+bag code takes rosbags' public ``Reader.messages()`` / ``Writer.write`` instead, which gives the
+same messages and the same files, only slower.
+
+``NPTS_ROLL_BAG_FAST_PATHS=0`` in the environment turns the fast paths off on the tested
+release too (read at every call, so a test can compare both paths in one process).
+"""
+
+from __future__ import annotations
+
+import os
+from functools import lru_cache
+from typing import Final
+
+#: The rosbags release whose internals the fast paths use (constraints.txt pins it).
+ROSBAGS_FAST_PATH_VERSION: Final = "0.11.9"
+#: Environment variable that turns the fast paths off when set to ``0``.
+FAST_PATHS_ENV: Final = "NPTS_ROLL_BAG_FAST_PATHS"
+
+
+@lru_cache(maxsize=1)
+def rosbags_version() -> str:
+    """The installed rosbags release, from its distribution metadata (rosbags has no ``__version__``)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("rosbags")
+    except PackageNotFoundError:  # a vendored or source checkout: treat as untested
+        return "unknown"
+
+
+def fast_paths_enabled() -> bool:
+    """True when the installed rosbags is the tested release and the environment does not forbid it."""
+    if os.environ.get(FAST_PATHS_ENV, "1").strip() == "0":
+        return False
+    return rosbags_version() == ROSBAGS_FAST_PATH_VERSION

@@ -7,7 +7,11 @@ Writes the bag to a temporary directory, then times, in one run and side by side
 * ``iter_raw`` + ``decode_imu_batch`` (the generic path: rosbags iteration, join, decode),
 * rosbags ``deserialize_cdr`` per message, and rosbags ``serialize_cdr`` per message versus
   ``encode_imu_batch`` / ``encode_accel_stamped_batch`` / ``encode_joint_state_batch``,
-* rosbags ``Writer.write`` per message versus ``BagSink.write_raw_batch``.
+* rosbags ``Writer.write`` per message versus ``BagSink.write_raw_batch``,
+* the offline replay's prediction bag (``write_predictions``: AccelStamped x 2 and JointState
+  per sample, 3 x 278 k messages): list encoders plus ``write_raw_batch`` (the old way), the
+  packed encoders (``pack_*``, one buffer per topic), and the public-API fallback
+  (``NPTS_ROLL_BAG_FAST_PATHS=0``, what another rosbags release gets).
 
 Each timing is the best of ``--repeat`` runs (the machine is shared, so the minimum is the
 figure to compare). The first call of each numba kernel, which loads it from numba's cache
@@ -20,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import os
 import tempfile
 import time
 from collections.abc import Callable
@@ -27,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from npts_roll.io import bags, cdr
+from npts_roll.io import bags, cdr, fast_paths
 
 IMU = "sensor_msgs/msg/Imu"
 
@@ -155,6 +160,43 @@ def main() -> None:
     rows.append(("join_raw (bytes list -> one buffer)", _best(lambda: cdr.join_raw(raws), args.repeat), n))
     rows.append(("decode_imu_buffer (decode only)", _best(lambda: cdr.decode_imu_buffer(buf, offsets, lengths), args.repeat), n))
 
+    # The prediction bag of the offline replay: three topics of n messages each.
+    rng = np.random.default_rng(7)
+    lin, ang, state = rng.normal(size=(n, 3)), rng.normal(size=(n, 3)), rng.normal(size=(n, 6))
+    joints = ["q1", "q2", "q3"]
+    pred_topics = {"/npts/accel": "geometry_msgs/msg/AccelStamped", "/patient/accel": "geometry_msgs/msg/AccelStamped",
+                   "/npts/state": "sensor_msgs/msg/JointState"}
+
+    def predictions(tmp: str, *, packed: bool) -> None:
+        accel = cdr.pack_accel_stamped if packed else cdr.encode_accel_stamped_batch
+        js = cdr.pack_joint_state if packed else cdr.encode_joint_state_batch
+        with bags.write_bag(Path(tmp) / f"pred_{time.perf_counter_ns()}") as sink:
+            for topic, msgtype in pred_topics.items():
+                sink.add_topic(topic, msgtype)
+            sink.write_raw_batch("/npts/accel", batch.stamp_ns, accel(batch.stamp_ns, "npts", lin, ang))
+            sink.write_raw_batch("/patient/accel", batch.stamp_ns, accel(batch.stamp_ns, "patient", lin, ang))
+            sink.write_raw_batch("/npts/state", batch.stamp_ns, js(batch.stamp_ns, "npts", joints, state[:, :3], state[:, 3:]))
+
+    accel_msg = store.types["geometry_msgs/msg/AccelStamped"]
+    hdr, tm = store.types["std_msgs/msg/Header"], store.types["builtin_interfaces/msg/Time"]
+    vec, acc = store.types["geometry_msgs/msg/Vector3"], store.types["geometry_msgs/msg/Accel"]
+    sample = [
+        accel_msg(header=hdr(stamp=tm(sec=int(s // 10**9), nanosec=int(s % 10**9)), frame_id="npts"),
+                  accel=acc(linear=vec(*lin[i]), angular=vec(*ang[i])))
+        for i, s in enumerate(batch.stamp_ns[:k].tolist())
+    ]
+    with tempfile.TemporaryDirectory() as tmp:
+        predictions(tmp, packed=True)  # warm-up: numba kernels, rosbags writer import
+        listed = _best(lambda: predictions(tmp, packed=False), args.repeat)
+        rows.append(("predictions: list encoders + write_raw_batch", listed, 3 * n))
+        rows.append(("predictions: pack_* + write_raw_batch", _best(lambda: predictions(tmp, packed=True), args.repeat), 3 * n))
+        os.environ[fast_paths.FAST_PATHS_ENV] = "0"
+        rows.append(("predictions: public-API fallback", _best(lambda: predictions(tmp, packed=True), 1), 3 * n))
+        del os.environ[fast_paths.FAST_PATHS_ENV]
+    accel_type = accel_msg.__msgtype__
+    serialize_s = _best(lambda: [store.serialize_cdr(m, accel_type) for m in sample], 1)
+    rows.append(("rosbags serialize_cdr per AccelStamped", serialize_s, k))
+
     per = {what: s / m * 1e6 for what, s, m in rows}
     ref = per["rosbags bare iteration (reader.messages())"]
     print(f"{n} Imu messages ({args.seconds:g} s at {args.rate_hz:g} Hz), {args.storage}, best of {args.repeat}")
@@ -162,12 +204,20 @@ def main() -> None:
     print(f"{'':48s} {'us/msg':>8s} {'x bare iter':>12s} {'x real time':>12s}")
     for what, s, m in rows:
         us = s / m * 1e6
-        realtime = (m / args.rate_hz) / s
+        per_sample = 3 if what.startswith("predictions") else 1  # three messages per IMU sample
+        realtime = (m / per_sample / args.rate_hz) / s
         print(f"{what:48s} {us:8.3f} {us / ref:12.2f} {realtime:12.0f}")
     ours_us = per["read_imu (iterate + join + decode)"]
     print(
         f"read_imu: {ours_us:.2f} us/msg = {ours_us / ref:.2f}x the bare rosbags iteration and "
         f"1/{per['rosbags deserialize_cdr per message'] / ours_us:.0f} of rosbags deserialize per message"
+    )
+    packed_us = per["predictions: pack_* + write_raw_batch"]
+    print(
+        f"prediction bag: {packed_us * 3 * n * 1e-6:.3f} s for {3 * n} messages = {packed_us:.3f} us/msg; "
+        f"{per['predictions: list encoders + write_raw_batch'] / packed_us:.2f}x faster than the list encoders, "
+        f"{per['predictions: public-API fallback'] / packed_us:.1f}x faster than the public-API fallback, "
+        f"1/{per['rosbags serialize_cdr per AccelStamped'] / packed_us:.0f} of rosbags serialize_cdr alone"
     )
 
 

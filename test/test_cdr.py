@@ -138,21 +138,36 @@ def _good_raw(frame: str = "imu") -> bytes:
     return cdr.encode_imu_batch(_random_imu_batch(1, np.random.default_rng(3), frame))[0]
 
 
-@pytest.mark.parametrize(
-    ("make_bad", "reason_part"),
-    [
-        (lambda r: r[:3], "shorter than the 4-byte CDR header"),
-        (lambda r: r[:-8], "truncated"),
-        (lambda r: r + bytes(8), "longer than an Imu"),
-        (lambda r: b"\x00\x07" + r[2:], "unknown CDR encapsulation"),
-        (lambda r: r[:12] + b"\x00\x00\x00\x00" + r[16:], "length field is 0"),
-        (lambda r: r[:12] + b"\xff\xff\x00\x00" + r[16:], "runs past the end"),
-        (lambda r: r[:19] + b"X" + r[20:], "lacks its NUL terminator"),
-        (lambda r: r[:16] + b"\xff\xfe\xfd" + r[19:], "not valid UTF-8"),
-        (lambda r: r[:4] + struct.pack("<iI", 2**31 - 1, 10**9) + r[12:], "carries past the int32 seconds"),
-    ],
-)
-def test_decode_rejects_malformed_messages_naming_the_index(make_bad: Callable[[bytes], bytes], reason_part: str) -> None:
+S = cdr.ImuStatus
+#: Hand-made malformed messages, the status both decoders must give, and words of its reason.
+MALFORMED: list[tuple[Callable[[bytes], bytes], cdr.ImuStatus, str]] = [
+    (lambda r: r[:3], S.SHORT, "shorter than the 4-byte CDR header"),
+    (lambda r: r[:-8], S.TRUNCATED, "truncated"),
+    (lambda r: r + bytes(8), S.TOO_LONG, "longer than an Imu"),
+    (lambda r: b"\x00\x07" + r[2:], S.BAD_ENCAPSULATION, "unknown CDR encapsulation"),
+    (lambda r: b"\x01\x01" + r[2:], S.BAD_ENCAPSULATION, "unknown CDR encapsulation"),
+    (lambda r: b"\x00\x00" + r[2:], S.BIG_ENDIAN, "big-endian CDR"),
+    (lambda r: r[:12] + b"\x00\x00\x00\x00" + r[16:], S.ZERO_FRAME_LENGTH, "length field is 0"),
+    (lambda r: r[:12] + b"\xff\xff\x00\x00" + r[16:], S.FRAME_OVERRUN, "runs past the end"),
+    (lambda r: r[:19] + b"X" + r[20:], S.FRAME_UNTERMINATED, "lacks its NUL terminator"),
+    (lambda r: r[:16] + b"\xff\xfe\xfd" + r[19:], S.FRAME_NOT_UTF8, "not valid UTF-8"),
+    (lambda r: r[:4] + struct.pack("<iI", 2**31 - 1, 10**9) + r[12:], S.STAMP_OVERFLOW, "carries past the int32 seconds"),
+]
+
+
+def test_every_refusal_status_has_one_distinct_reason_and_a_case_here() -> None:
+    refusals = [s for s in cdr.ImuStatus if s != cdr.ImuStatus.OK]
+    assert set(cdr.IMU_STATUS_REASONS) == set(cdr.ImuStatus)
+    assert cdr.ImuStatus.OK.reason == ""
+    reasons = [s.reason for s in refusals]
+    assert all(reasons) and len(set(reasons)) == len(reasons)
+    assert {status for _, status, _ in MALFORMED} == set(refusals)  # the cases below cover them all
+
+
+@pytest.mark.parametrize(("make_bad", "status", "reason_part"), MALFORMED)
+def test_decode_rejects_malformed_messages_naming_the_index(
+    make_bad: Callable[[bytes], bytes], status: cdr.ImuStatus, reason_part: str
+) -> None:
     good = _good_raw("imu")  # frame "imu\0" ends exactly at body offset 16
     bad = make_bad(good)
     raws = [good, good, bad, good]
@@ -164,11 +179,13 @@ def test_decode_rejects_malformed_messages_naming_the_index(make_bad: Callable[[
     one = cdr.decode_imu_message(bad)  # the live node's decoder refuses it for the same reason
     assert isinstance(one, str) and one == str(info.value).split(": ", 1)[1].split("; check")[0]
     assert reason_part in one
+    assert one == status.reason  # both decoders name the same status
 
     buf, offsets, lengths = cdr.join_raw(raws)
     result = cdr.decode_imu_buffer(buf, offsets, lengths)
     assert result.rejected_index.tolist() == [2]
     assert reason_part in result.rejected_reason[0]
+    assert result.rejected_reason == [status.reason]
     assert result.accepted_index.tolist() == [0, 1, 3]
     assert len(result.batch) == 3
     assert result.n_input == 4
@@ -356,3 +373,57 @@ def test_generic_fallback_round_trips_through_the_typestore() -> None:
     assert decoded.data == "synthetic floor motion"
     with pytest.raises(BagError, match="cannot decode a std_msgs/msg/String"):
         cdr.decode_message(raw[:6], "std_msgs/msg/String")
+
+
+# --- packed batches: one buffer, no bytes object per message ------------------------------------
+
+
+def _unpack(packed: cdr.PackedMessages) -> list[bytes]:
+    """Slice the buffer by hand with the offsets and lengths, independent of to_list()."""
+    data = packed.data.tobytes()
+    return [data[o : o + n] for o, n in zip(packed.offsets.tolist(), packed.lengths.tolist(), strict=True)]
+
+
+def test_packed_encoders_hold_the_bytes_rosbags_writes() -> None:
+    rng = np.random.default_rng(50)
+    n = 5
+    stamps = rng.integers(0, 2**31 * 10**9, size=n)
+    linear, angular = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    names = ["q1", "q2", "q3"]
+    store = _store()
+    accel_type, js_type = store.types["geometry_msgs/msg/AccelStamped"], store.types["sensor_msgs/msg/JointState"]
+    vec = store.types["geometry_msgs/msg/Vector3"]
+
+    def header(i: int) -> Any:
+        return _header(int(stamps[i]), "npts")
+
+    expected_accel = [
+        _serialize(accel_type(header=header(i), accel=store.types["geometry_msgs/msg/Accel"](
+            linear=vec(*linear[i]), angular=vec(*angular[i]))), "geometry_msgs/msg/AccelStamped")
+        for i in range(n)
+    ]
+    expected_js = [
+        _serialize(js_type(header=header(i), name=names, position=linear[i], velocity=angular[i], effort=np.empty(0)),
+                   "sensor_msgs/msg/JointState")
+        for i in range(n)
+    ]
+    accel = cdr.pack_accel_stamped(stamps, "npts", linear, angular)
+    joints = cdr.pack_joint_state(stamps, "npts", names, linear, angular)
+    assert _unpack(accel) == accel.to_list() == expected_accel
+    assert _unpack(joints) == joints.to_list() == expected_js
+    rows = accel.rows()
+    assert rows is not None and rows.shape == (n, len(expected_accel[0]))
+    assert rows[2].tobytes() == expected_accel[2]
+
+
+def test_packed_imu_with_per_message_frames_keeps_message_order() -> None:
+    batch = _random_imu_batch(7, np.random.default_rng(51), ["a", "bbbbbbbbb", "a", "", "bbbbbbbbb", "a", "cc"])
+    packed = cdr.pack_imu(batch)
+    expected = [_serialize(_rosbags_imu(batch, i), IMU) for i in range(7)]
+    assert _unpack(packed) == packed.to_list() == expected
+    assert packed.rows() is None  # sizes differ: no (N, size) view
+    part = packed.part(2, 5)
+    assert _unpack(part) == expected[2:5]
+    from_list = cdr.PackedMessages.from_list(expected)
+    assert _unpack(from_list) == expected and from_list.rows() is None
+    assert len(cdr.pack_imu(batch.select(np.arange(0)))) == 0

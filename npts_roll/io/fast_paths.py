@@ -34,8 +34,13 @@ def rosbags_version() -> str:
         return "unknown"
 
 
+def fast_paths_allowed(installed_version: str, env_value: str | None) -> bool:
+    """The rule: the exact tested rosbags release, and ``NPTS_ROLL_BAG_FAST_PATHS`` not ``0``."""
+    if env_value is not None and env_value.strip() == "0":
+        return False
+    return installed_version == ROSBAGS_FAST_PATH_VERSION
+
+
 def fast_paths_enabled() -> bool:
     """True when the installed rosbags is the tested release and the environment does not forbid it."""
-    if os.environ.get(FAST_PATHS_ENV, "1").strip() == "0":
-        return False
-    return rosbags_version() == ROSBAGS_FAST_PATH_VERSION
+    return fast_paths_allowed(rosbags_version(), os.environ.get(FAST_PATHS_ENV))

@@ -184,10 +184,14 @@ def test_written_bags_are_the_same_files_both_ways(
     for key, got in files.items():
         assert got == reference, key
     with bags.open_bag(tmp_path / "1True" / "bag") as source:
-        read = bags.read_imu(source)
         assert source.topic_message_counts() == {"/floor/imu": 6000, "/npts/accel": 6001, "/npts/state": 6000}
+    fast, public, fast_raws, public_raws = _read_both(tmp_path / "1True" / "bag", monkeypatch)
+    _assert_same_read(fast, public)
     for name in FIELDS:
-        assert_array_equal(getattr(read.imu, name), getattr(batch, name), err_msg=name)
+        assert_array_equal(getattr(fast.imu, name), getattr(batch, name), err_msg=name)
+    assert fast_raws == public_raws
+    times = [t for _, t, _ in fast_raws]
+    assert len(times) == 18_001 and times == sorted(times)  # log-time order across topics and files
 
 
 def test_the_fallback_writer_is_rosbags_own(tmp_path: Path, public_api: None) -> None:

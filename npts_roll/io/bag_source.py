@@ -25,8 +25,11 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Final, NamedTuple
 
+import numpy as np
+
 from npts_roll.core.errors import BagError
 from npts_roll.io.cdr import jazzy_typestore
+from npts_roll.io.fast_paths import fast_paths_enabled
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Iterator, Mapping
@@ -241,9 +244,11 @@ class BagSource:
         if not self._is_open:
             msg = f"bag {self.path} is already closed; open it again with open_bag()"
             raise BagError(msg)
-        if self._r2 is not None and isinstance(self._r2.storage, DirectoryReader):
+        fast = fast_paths_enabled()
+        if fast and self._r2 is not None and isinstance(self._r2.storage, DirectoryReader):
             # Storage-level connections (see the module docstring for why), and a merge across
-            # the files of a split bag: rosbags would yield them one after the other.
+            # the files of a split bag: rosbags would yield them one after the other. Both use
+            # DirectoryReader internals, so only on the rosbags release they were written for.
             directory = self._r2.storage
             streams: list[Iterator[tuple[Connection, int, bytes]]] = []
             for st in directory.storages:
@@ -258,8 +263,18 @@ class BagSource:
                 yield from heapq.merge(*streams, key=lambda m: m[1])
             return
         wanted = [c for c in self._reader.connections if topics is None or c.topic in topics]
-        if wanted:
+        if not wanted:
+            return
+        if fast or self._r2 is None:
             yield from self._reader.messages(connections=wanted)
+            return
+        # Public API only: rosbags yields the files of a split bag one after the other, each in
+        # log-time order; a stable sort gives the order of the merge above (file order on ties).
+        items = list(self._reader.messages(connections=wanted))
+        times = np.fromiter((m[1] for m in items), np.int64, count=len(items))
+        if items and bool(np.any(np.diff(times) < 0)):
+            items = [items[i] for i in np.argsort(times, kind="stable").tolist()]
+        yield from items
 
     def _damaged(self, err: Exception, n: int) -> BagError:
         detail = _detail(err)

@@ -1,14 +1,19 @@
 """Whether the fast bag paths that reach into rosbags' internals may run.
 
-:mod:`npts_roll.io.mcap_read` (the mcap chunk scanner) and :mod:`npts_roll.io.mcap_write` (the
-batch mcap writer) use attributes and classes of rosbags that are not its public API
-(``McapReader.bio``/``chunks``, ``McapWriter.chunk``/``close_chunk``, ``Sqlite3Writer.cursor``).
+:mod:`npts_roll.io.mcap_read` (the mcap chunk scanner), :mod:`npts_roll.io.mcap_write` (the
+batch mcap writer) and the raw stream of :class:`npts_roll.io.bag_source.BagSource` (per-file
+streams of a rosbag2 directory, merged) use attributes and classes of rosbags that are not its
+public API (``McapReader.bio``/``chunks``, ``McapWriter.chunk``/``close_chunk``,
+``Sqlite3Writer.cursor``, ``DirectoryReader.storages``).
 They were written against, and are tested on, one rosbags release; on any other release the
 bag code takes rosbags' public ``Reader.messages()`` / ``Writer.write`` instead, which gives the
 same messages and the same files, only slower.
 
 ``NPTS_ROLL_BAG_FAST_PATHS=0`` in the environment turns the fast paths off on the tested
-release too (read at every call, so a test can compare both paths in one process).
+release too (read at every call, so a test can compare both paths in one process). On 0.11.9
+that also gives up the workaround for bags whose metadata.yaml QoS differs from their storage
+file's (:mod:`npts_roll.io.bag_source`): rosbags' public iteration yields none of their
+messages, which :func:`npts_roll.io.bags.read_imu` reports as a damaged bag.
 """
 
 from __future__ import annotations

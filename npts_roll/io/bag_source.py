@@ -91,10 +91,6 @@ def _read_hint(path: Path, detail: str) -> str:
     return "the bag is damaged or is not a rosbag2 or ROS 1 bag; re-record it or restore a copy"
 
 
-# ---------------------------------------------------------------------------------------------
-# Reading
-
-
 class BagSource:
     """An open bag (use :func:`open_bag`). Close it, or use it as a context manager."""
 

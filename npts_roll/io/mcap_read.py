@@ -23,8 +23,6 @@ if TYPE_CHECKING:
 
     from rosbags.rosbag2.storage_mcap import McapReader
 
-# Fast path for mcap storage: read the chunks rosbags indexed, scan their records in one loop.
-
 
 @njit(cache=True, nogil=True)
 def _u64(buf: np.ndarray, p: int | np.int64) -> np.int64:

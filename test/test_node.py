@@ -841,7 +841,7 @@ def test_at_50_hz_the_metrics_carry_their_band_limit_and_the_log_says_so_once(
         harness.spin_until(lambda: node.pipeline.counters.answered == n, 20.0, "the 50 Hz samples answered")
         node._on_psd_timer()
         node._on_psd_timer()
-        values = dict(zip(node._metrics_msg.name, node._metrics_msg.position, strict=True))
+        values = dict(zip(node.spectra.metrics_msg.name, node.spectra.metrics_msg.position, strict=True))
         for axis in topics.METRIC_AXES.values():
             assert values[f"{axis}.band_limit_hz"] == pytest.approx(20.0, rel=1e-9)  # 0.4 fs
             assert values[f"{axis}.full_band"] == 0.0
@@ -852,7 +852,7 @@ def test_at_50_hz_the_metrics_carry_their_band_limit_and_the_log_says_so_once(
         assert ref is not None and ref.a_w_rms_m_s2 > 0.0
         assert values["vertical.a_w_rms_m_s2"] == pytest.approx(ref.a_w_rms_m_s2, rel=1e-9)
         assert node.monitor is not None and node.monitor.fs_hz == pytest.approx(50.0, rel=1e-12)
-        psd = node._psd_msgs["floor_vertical"]
+        psd = node.spectra.psd_msgs["floor_vertical"]
         assert psd.data[psd.layout.dim[1].size - 1] == pytest.approx(25.0, rel=1e-12)  # up to Nyquist
         err = capfd.readouterr().err
         assert err.count("ISO 2631-1 metrics cover 0.5-20 Hz only") == 1, err

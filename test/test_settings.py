@@ -202,7 +202,7 @@ def test_node_keys_follow_rcl_wildcards(key: str, namespace: str, matches: bool)
 # --- descriptions --------------------------------------------------------------------------------
 
 
-def test_field_docs_prefer_metadata_then_comments_then_attributes() -> None:
+def test_field_docs_come_from_field_metadata_only() -> None:
     @dataclasses.dataclass
     class Example:
         """Example.
@@ -210,19 +210,15 @@ def test_field_docs_prefer_metadata_then_comments_then_attributes() -> None:
         Attributes
         ----------
         c_s:
-            From the docstring.
+            A docstring is documentation, not a parameter description.
         """
 
-        #: From a comment.
+        #: A comment is not read either.
         a_m: float = dataclasses.field(default=1.0, metadata={"description": "From metadata."})
-        #: Shared by two fields.
         b_m: float = 2.0
-        b2_m: float = 3.0
         c_s: float = 4.0
 
-    docs = field_docs(Example)
-    assert docs == {"a_m": "From metadata.", "b_m": "Shared by two fields.", "b2_m": "Shared by two fields.",
-                    "c_s": "From the docstring."}
+    assert field_docs(Example) == {"a_m": "From metadata."}
 
 
 def test_every_parameter_is_described_with_its_source_text() -> None:
@@ -233,6 +229,10 @@ def test_every_parameter_is_described_with_its_source_text() -> None:
     # A name standing in for a missing description ("Model: M_kg") would end with the bare name.
     for name, spec in specs.items():
         assert not spec.description.endswith(name.rsplit(".", 1)[-1]), name
+        text = spec.description
+        for label in ("Model: ", "Conditioning: ", "Spectra (Welch): "):
+            text = text.removeprefix(label)
+        assert len(text.strip()) >= 10, name  # a sentence, not empty after the part's label
 
 
 # --- offline: the file applied as the node applies it ---------------------------------------------

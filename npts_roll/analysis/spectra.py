@@ -52,36 +52,26 @@ def _is_int(value: object) -> bool:
 class WelchConfig:
     """Segmenting, windowing and averaging of a Welch PSD estimate.
 
-    Attributes
-    ----------
-    fs_hz:
-        Sampling frequency [Hz].
-    nperseg:
-        Segment length [samples].
-    noverlap:
-        Samples shared by consecutive segments; the hop is ``nperseg - noverlap``.
-    nfft:
-        FFT length [samples], ``>= nperseg`` (segments are zero-padded).
-    window:
-        Any ``scipy.signal.get_window`` specification.
-    symmetric_window:
-        ``True`` for the symmetric window MATLAB uses (``hamming(N)``), ``False`` for the
-        periodic ("DFT-even") window ``scipy.signal.welch`` uses.
-    detrend:
-        ``"none"`` (MATLAB ``pwelch``), ``"constant"`` (``scipy.signal.welch`` default) or
-        ``"linear"``, applied per segment.
-    n_segments:
-        K, the number of most recent segments :class:`RollingWelch` averages.
+    Each field's description is its ``metadata["description"]`` (the node's parameter
+    descriptors read it).
     """
 
-    fs_hz: float
-    nperseg: int = 1000
-    noverlap: int = 500
-    nfft: int = 1024
-    window: WindowSpec = "hamming"
-    symmetric_window: bool = True
-    detrend: Detrend = "none"
-    n_segments: int = 30
+    fs_hz: float = field(metadata={"description": "Sampling frequency [Hz]."})
+    nperseg: int = field(default=1000, metadata={"description": "Segment length [samples]."})
+    noverlap: int = field(default=500, metadata={
+        "description": "Samples shared by consecutive segments; the hop is nperseg - noverlap [samples]."})
+    nfft: int = field(default=1024, metadata={
+        "description": "FFT length [samples], >= nperseg (segments are zero-padded)."})
+    window: WindowSpec = field(default="hamming", metadata={
+        "description": "Any scipy.signal.get_window specification."})
+    symmetric_window: bool = field(default=True, metadata={
+        "description": "True for the symmetric window MATLAB uses (hamming(N)), False for the periodic "
+        '("DFT-even") window scipy.signal.welch uses.'})
+    detrend: Detrend = field(default="none", metadata={
+        "description": '"none" (MATLAB pwelch), "constant" (scipy.signal.welch default) or "linear", '
+        "applied per segment."})
+    n_segments: int = field(default=30, metadata={
+        "description": "K, the number of most recent segments RollingWelch averages."})
     _window: FloatArray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:

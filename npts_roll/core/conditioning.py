@@ -26,8 +26,10 @@ acceleration itself (:mod:`npts_roll.core.model`).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -62,33 +64,49 @@ LEVEL_MODES = ("none", "auto")
 LEVEL_MAX_TILT_DEG = 10.0
 
 
+def _described(default: Any, description: str) -> Any:
+    """A field whose description the node's parameter descriptors read (as in params.py)."""
+    return dataclasses.field(default=default, metadata={"description": description})
+
+
 @dataclass(frozen=True)
 class ConditioningConfig:
     """How floor IMU samples become model inputs. Angles in rad, rates in Hz, times in s."""
 
     #: Mounting of the IMU in the vehicle: ``v_vehicle = Rz(yaw) Ry(pitch) Rx(roll) v_imu``.
-    mount_roll_rad: float = 0.0
-    mount_pitch_rad: float = 0.0
-    mount_yaw_rad: float = 0.0
+    mount_roll_rad: float = _described(0.0, "Mounting of the IMU in the vehicle, roll [rad]: "
+                                       "v_vehicle = Rz(yaw) Ry(pitch) Rx(roll) v_imu.")
+    mount_pitch_rad: float = _described(0.0, "Mounting of the IMU in the vehicle, pitch [rad]: "
+                                        "v_vehicle = Rz(yaw) Ry(pitch) Rx(roll) v_imu.")
+    mount_yaw_rad: float = _described(0.0, "Mounting of the IMU in the vehicle, yaw [rad]: "
+                                      "v_vehicle = Rz(yaw) Ry(pitch) Rx(roll) v_imu.")
     #: Axis convention the sensor reports in: "flu" (REP-103) or "frd" (z down, NED systems).
-    sensor_frame: str = "flu"
+    sensor_frame: str = _described("flu", 'Axis convention the sensor reports in: "flu" (REP-103) or "frd" '
+                                   "(z down, NED systems).")
     #: Corner of the bias/drift removal (leaky roll integration, acceleration high-pass).
-    highpass_hz: float = 0.05
+    highpass_hz: float = _described(0.05, "Corner of the bias/drift removal (leaky roll integration, "
+                                    "acceleration high-pass) [Hz].")
     #: Take the floor roll from the message's orientation when it carries one.
-    use_orientation: bool = False
+    use_orientation: bool = _described(False, "Take the floor roll from the message's orientation when it "
+                                       "carries one.")
     #: Remove a small mounting tilt measured from gravity: none (default) or auto (offline from the
     #: whole record, live from the first level_window_s of samples).
-    level: str = "none"
+    level: str = _described("none", "Remove a small mounting tilt measured from gravity: none (default) or auto "
+                            "(offline from the whole record, live from the first level_window_s of samples).")
     #: Live levelling: seconds of samples averaged before the tilt is measured and removed.
-    level_window_s: float = 10.0
+    level_window_s: float = _described(10.0, "Live levelling: samples averaged before the tilt is measured and "
+                                       "removed [s].")
     #: A forward gap longer than this restarts the model; so does a backward jump longer than it.
-    sensor_timeout_s: float = 0.1
+    sensor_timeout_s: float = _described(0.1, "A forward gap between stamps longer than this restarts the model; "
+                                         "so does a backward jump longer than it [s].")
     #: Samples with any |specific force| component at or above this are rejected as saturated.
-    accel_saturation_m_s2: float = 156.9
+    accel_saturation_m_s2: float = _described(156.9, "Samples with any |specific force| component at or above this "
+                                              "are rejected as saturated [m/s^2].")
     #: Samples with any |rate| component at or above this are rejected as saturated.
-    gyro_saturation_rad_s: float = 34.9
+    gyro_saturation_rad_s: float = _described(34.9, "Samples with any |rate| component at or above this are "
+                                              "rejected as saturated [rad/s].")
     #: Standard gravity removed from the vertical channel.
-    g_m_s2: float = 9.81
+    g_m_s2: float = _described(9.81, "Standard gravity removed from the vertical channel [m/s^2].")
 
     def __post_init__(self) -> None:
         for name in ("mount_roll_rad", "mount_pitch_rad", "mount_yaw_rad"):

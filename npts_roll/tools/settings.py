@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import difflib
-import inspect
 import math
 import re
 from collections.abc import Iterable, Mapping
@@ -88,47 +87,20 @@ def _type_name(value: Any) -> str:
 
 
 def field_docs(cls: type) -> dict[str, str]:
-    """Field descriptions of a dataclass.
+    """Field descriptions of a dataclass: each field's ``field(metadata={"description": ...})``.
 
-    In order of preference: ``field(metadata={"description": ...})``, the ``#:`` comment above
-    the field (consecutive fields under one comment share it), the numpydoc Attributes section.
-    Read from the class itself, so a field added to the core later is described without
-    touching this module.
+    Read from the class itself (:func:`dataclasses.fields`), so a field added to the core later
+    is described where it is defined, without touching this module; a field without one is left
+    out (and :func:`parameter_specs` refuses it).
     """
-    docs: dict[str, str] = {}
+    return {f.name: str(f.metadata["description"]) for f in dataclasses.fields(cls) if f.metadata.get("description")}
+
+
+def _description(docs: dict[str, str], cls: type, name: str) -> str:
     try:
-        source = inspect.getsource(cls)
-    except (OSError, TypeError):  # pragma: no cover - frozen or source-less installs
-        source = ""
-    pending: list[str] = []
-    last = ""
-    for line in source.splitlines():
-        text = line.strip()
-        if text.startswith("#:"):
-            pending.append(text[2:].strip())
-            continue
-        match = re.match(r"^(\w+)\s*:\s*[\w\[\]|. ]+(=|$)", text)
-        if match and not text.startswith(("def ", "return")):
-            if pending:
-                last = " ".join(pending)
-            docs[match.group(1)] = last if (pending or last) else ""
-        else:
-            last = ""
-        pending = []
-    attrs = re.search(r"Attributes\n-+\n(.*?)(?:\n\S[^\n]*\n-+\n|\Z)", inspect.getdoc(cls) or "", re.S)
-    if attrs:
-        current = ""
-        for line in attrs.group(1).splitlines():
-            if re.match(r"^\w+:?$", line):
-                current = line.rstrip(":")
-                docs[current] = ""
-            elif current and line.startswith(" "):
-                docs[current] = (docs[current] + " " + line.strip()).strip()
-    for f in dataclasses.fields(cls):
-        described = f.metadata.get("description")
-        if described:
-            docs[f.name] = str(described)
-    return {k: re.sub(r":\w+:`~?([^`]+)`", r"\1", v).replace("``", "") for k, v in docs.items() if v}
+        return docs[name]
+    except KeyError:  # a programming error: every parameter is described where it is defined
+        raise RuntimeError(f'{cls.__name__}.{name} has no field(metadata={{"description": ...}})') from None
 
 
 _NODE_DOCS = {
@@ -166,7 +138,7 @@ def parameter_specs() -> list[ParamSpec]:
     specs: list[ParamSpec] = []
     docs = field_docs(RollParams)
     for f in dataclasses.fields(RollParams):
-        specs.append(ParamSpec(ROS_PREFIX + f.name, float(f.default), f"Model: {docs.get(f.name, f.name)}"))  # type: ignore[arg-type]
+        specs.append(ParamSpec(ROS_PREFIX + f.name, float(f.default), f"Model: {_description(docs, RollParams, f.name)}"))  # type: ignore[arg-type]
     defaults = IntegratorConfig()
     specs.append(ParamSpec("dt_s", defaults.dt_s, _NODE_DOCS["dt_s"], float_range=(1e-6, 0.02)))
     specs.append(ParamSpec("integrator_scheme", defaults.scheme, _NODE_DOCS["integrator_scheme"]))
@@ -179,14 +151,14 @@ def parameter_specs() -> list[ParamSpec]:
             rng = (-2.0 * math.pi, 2.0 * math.pi)
         elif f.name == "highpass_hz":
             rng = (0.001, 1.0)
-        specs.append(ParamSpec(f"conditioning.{f.name}", value, f"Conditioning: {docs.get(f.name, f.name)}",
+        specs.append(ParamSpec(f"conditioning.{f.name}", value, f"Conditioning: {_description(docs, ConditioningConfig, f.name)}",
                                float_range=rng))
     docs = field_docs(WelchConfig)
     for f in dataclasses.fields(WelchConfig):
         if not f.init or f.name in _WELCH_SKIP:
             continue
         value = _ros_value(getattr(_WELCH_TEMPLATE, f.name))
-        text = docs.get(f.name, f.name)
+        text = _description(docs, WelchConfig, f.name)
         if f.name == "window":
             text += " Written as a name (hamming) or name,arg (kaiser,8)."
         specs.append(ParamSpec(f"psd.{f.name}", value, f"Spectra (Welch): {text}", read_only=True,

@@ -1071,3 +1071,62 @@ def test_conditioning_level_auto_levels_the_live_input_after_its_window(harness:
         assert kv["gravity.level"] == "levelled: removed a tilt of 3.00 deg (roll +3.00 deg, pitch +0.00 deg)"
     finally:
         node.destroy_node()
+
+
+def test_without_the_imu_thread_the_executor_answers_every_sample(harness: Harness) -> None:
+    """In this process, over DDS: the public path (what the node falls back to on an rclpy whose
+    private API the IMU thread does not know) gives the offline numbers, sample for sample."""
+    from rclpy.parameter import Parameter
+
+    from npts_roll.ros.node import RollNode
+
+    ns = "/t_public"
+    node = RollNode(context=harness.context, namespace=ns, imu_thread=False,
+                    parameter_overrides=[Parameter("imu_qos_reliability", value="reliable"),
+                                         # The burst is published before the executor takes any.
+                                         Parameter("imu_qos_depth", value=1000),
+                                         Parameter("max_lag_s", value=0.0)])
+    assert not node.uses_imu_thread
+    harness.executor.add_node(node)
+    client = Client(harness, ns)
+    try:
+        client.wait_connected()
+        n = 300
+        stamps, acc, gyro = samples(n, T0_NS, nan_at=(50,))
+        _status, pred = Pipeline().push_batch(stamps, acc, gyro)
+        client.publish(stamps, acc, gyro)
+        harness.spin_until(lambda: min(len(client.out.npts), len(client.out.patient), len(client.out.state)) >= n - 1,
+                           30.0, "the samples answered by the executor")
+        assert_outputs_match(client.out, pred)
+        assert (node.received, node.pipeline.counters.answered) == (n, n - 1)
+    finally:
+        for sub in client.subs:
+            harness.node.destroy_subscription(sub)
+        harness.node.destroy_publisher(client.imu_pub)
+        harness.executor.remove_node(node)
+        node.destroy_node()
+
+
+def test_the_validating_callback_only_validates_and_the_post_set_one_applies(harness: Harness) -> None:
+    """In this process: the on-set callback leaves the settings and the pipeline alone; only a
+    set that rclpy accepted (the post-set callback) changes them."""
+    from rclpy.parameter import Parameter
+
+    from npts_roll.ros.node import RollNode
+
+    node = RollNode(context=harness.context, namespace="/t_post_set")
+    try:
+        pipeline, settings = node.pipeline, node.settings
+        change = [Parameter("model.K_n_per_m", value=250000.0)]
+        assert node._on_set_parameters(change).successful
+        assert node.settings is settings and node.pipeline is pipeline  # validated, not applied
+        refused = node.set_parameters([Parameter("model.K_n_per_m", value=-1.0)])[0]
+        assert not refused.successful and node.settings is settings and node.pipeline is pipeline
+        assert node.set_parameters(change)[0].successful
+        assert node.settings.params.K_n_per_m == 250000.0 and node.pipeline is not pipeline
+        assert node.get_parameter("model.K_n_per_m").value == 250000.0
+        # A run-time change of the lag limit reaches the IMU path's estimator too.
+        assert node.set_parameters([Parameter("max_lag_s", value=0.25)])[0].successful
+        assert node.diag.max_lag_ns == 250_000_000
+    finally:
+        node.destroy_node()

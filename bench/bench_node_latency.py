@@ -8,7 +8,9 @@ takes ``receive wall clock - stamp`` per message. The targets, all with the same
   subscription callback, ``rclpy.spin``): Imu in -> AccelStamped out with no work;
 * ``raw_relay``: the same relay the way roll_node's IMU thread works (its own wait set, raw CDR
   in and out), still with no work: the floor of Python on rclpy and Fast DDS on this machine;
-* ``node``: ``roll_node`` with its default parameters.
+* ``node``: ``roll_node`` with its default parameters;
+* ``node_public``: ``roll_node`` without its IMU thread (rclpy's public API only, the executor
+  takes floor/imu): the path it falls back to on an rclpy other than the 7.1.x it is written for.
 
 The publisher and this process take and publish raw CDR from their own wait sets too, so that
 the measuring processes' share of the two cores stays small and the same for every target.
@@ -201,7 +203,31 @@ def run_raw_relay(namespace: str) -> None:
         rclpy.try_shutdown()
 
 
-RELAYS = {"relay": run_relay, "raw_relay": run_raw_relay}
+def run_node_public(namespace: str) -> None:
+    """roll_node on rclpy's public API alone: the executor takes floor/imu, no IMU thread.
+
+    What the node falls back to on an rclpy whose private API the IMU thread does not know
+    (npts_roll.ros.imu_path); measured to show what the thread saves.
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    from npts_roll.ros.node import RollNode
+
+    sys.setswitchinterval(0.0005)  # as the roll_node executable sets it
+    rclpy.init(args=["bench_node_public", "--ros-args", "-r", f"__ns:={namespace}"])
+    node = RollNode(imu_thread=False)
+    node.get_logger().info("bench node public ready")
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+RELAYS = {"relay": run_relay, "raw_relay": run_raw_relay, "node_public": run_node_public}
 
 # --- orchestration -------------------------------------------------------------------------------
 
@@ -386,7 +412,7 @@ def main() -> int:
     parser.add_argument("--rates", type=float, nargs="+", default=[1000.0, 5000.0])
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--wait", type=float, default=30.0)
-    parser.add_argument("--targets", nargs="+", choices=[*RELAYS, "node"], default=[*RELAYS, "node"],
+    parser.add_argument("--targets", nargs="+", choices=[*RELAYS, "node"], default=["relay", "raw_relay", "node"],
                         help="what to measure (the checks need relay and node)")
     args = parser.parse_args()
     if args.role == "publisher":
@@ -407,11 +433,11 @@ def main() -> int:
         listener.close()
 
     print()
-    print(f"{'target':<9} {'rate_hz':>8} {'sent':>7} {'recv':>7} {'drops':>6} {'p50_us':>8} {'p99_us':>8} "
+    print(f"{'target':<11} {'rate_hz':>8} {'sent':>7} {'recv':>7} {'drops':>6} {'p50_us':>8} {'p99_us':>8} "
           f"{'max_us':>9} {'cpu_%':>6} {'lag_drop':>8} {'proc_mean_us':>12} {'proc_max_us':>11}")
     for r in results:
         d, a = r.diag, r.diag_active
-        print(f"{r.target:<9} {r.rate_hz:>8.0f} {r.sent:>7} {r.received:>7} {r.sent - r.received:>6} {r.p50_us:>8.0f} "
+        print(f"{r.target:<11} {r.rate_hz:>8.0f} {r.sent:>7} {r.received:>7} {r.sent - r.received:>6} {r.p50_us:>8.0f} "
               f"{r.p99_us:>8.0f} {r.max_us:>9.0f} {r.cpu_pct:>6.1f} {d.get('dropped.lag', '-'):>8} "
               f"{a.get('processing_mean_us', '-'):>12} {a.get('processing_max_us', '-'):>11}")
     print()

@@ -142,3 +142,24 @@ def test_a_changed_or_missing_call_is_named() -> None:
     assert imu_path.private_api_problem("7.1.9", no_take) == "rclpy 7.1.9: Subscription.take_message is gone"
     no_wait_set = types.SimpleNamespace(Subscription=_Subscription, Publisher=_Publisher)
     assert imu_path.private_api_problem("7.1.9", no_wait_set) == "rclpy 7.1.9 has no WaitSet in its C extension"
+
+
+def test_initial_values_are_where_the_node_widens_them() -> None:
+    """RollNode._widen_overrides reads rclpy's ``Node._parameter_overrides`` (a dict of name to
+    Parameter) to take an integer given for a double; an rclpy that moves it fails here."""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        node = rclpy.create_node("t_overrides", namespace="/t_imu_path", context=context,
+                                 parameter_overrides=[Parameter("model.K_n_per_m", value=330000)])
+        try:
+            overrides = node._parameter_overrides
+            assert isinstance(overrides, dict)
+            assert overrides["model.K_n_per_m"].type_ == Parameter.Type.INTEGER
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)

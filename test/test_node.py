@@ -1116,6 +1116,7 @@ def test_the_validating_callback_only_validates_and_the_post_set_one_applies(har
 
     node = RollNode(context=harness.context, namespace="/t_post_set")
     try:
+        assert node.uses_imu_thread  # the default on the rclpy the IMU thread is written for
         pipeline, settings = node.pipeline, node.settings
         change = [Parameter("model.K_n_per_m", value=250000.0)]
         assert node._on_set_parameters(change).successful

@@ -10,7 +10,8 @@ takes ``receive wall clock - stamp`` per message. The targets, all with the same
   in and out), still with no work: the floor of Python on rclpy and Fast DDS on this machine;
 * ``node``: ``roll_node`` with its default parameters;
 * ``node_public``: ``roll_node`` without its IMU thread (rclpy's public API only, the executor
-  takes floor/imu): the path it falls back to on an rclpy other than the 7.1.x it is written for.
+  takes floor/imu): the path it falls back to on an rclpy other than the 7.1.x it is written for;
+* ``node_events``: the same, spun by ``rclpy.experimental.EventsExecutor`` in a ``spin_once`` loop.
 
 The publisher and this process take and publish raw CDR from their own wait sets too, so that
 the measuring processes' share of the two cores stays small and the same for every target.
@@ -203,23 +204,24 @@ def run_raw_relay(namespace: str) -> None:
         rclpy.try_shutdown()
 
 
-def run_node_public(namespace: str) -> None:
-    """roll_node on rclpy's public API alone: the executor takes floor/imu, no IMU thread.
-
-    What the node falls back to on an rclpy whose private API the IMU thread does not know
-    (npts_roll.ros.imu_path); measured to show what the thread saves.
-    """
+def _run_node_without_thread(namespace: str, *, events: bool) -> None:
     import rclpy
-    from rclpy.executors import ExternalShutdownException
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.experimental import EventsExecutor
 
     from npts_roll.ros.node import RollNode
 
     sys.setswitchinterval(0.0005)  # as the roll_node executable sets it
-    rclpy.init(args=["bench_node_public", "--ros-args", "-r", f"__ns:={namespace}"])
+    name = "node_events" if events else "node_public"
+    rclpy.init(args=[f"bench_{name}", "--ros-args", "-r", f"__ns:={namespace}"])
     node = RollNode(imu_thread=False)
-    node.get_logger().info("bench node public ready")
+    # EventsExecutor once delivered nothing under spin() and ignored SIGTERM: a spin_once loop.
+    executor = EventsExecutor() if events else SingleThreadedExecutor()
+    executor.add_node(node)
+    node.get_logger().info(f"bench {name.replace('_', ' ')} ready")
     try:
-        rclpy.spin(node)
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
@@ -227,7 +229,22 @@ def run_node_public(namespace: str) -> None:
         rclpy.try_shutdown()
 
 
-RELAYS = {"relay": run_relay, "raw_relay": run_raw_relay, "node_public": run_node_public}
+def run_node_public(namespace: str) -> None:
+    """roll_node on rclpy's public API alone: the executor takes floor/imu, no IMU thread.
+
+    What the node falls back to on an rclpy whose private API the IMU thread does not know
+    (npts_roll.ros.imu_path); measured to show what the thread saves.
+    """
+    _run_node_without_thread(namespace, events=False)
+
+
+def run_node_events(namespace: str) -> None:
+    """roll_node without its IMU thread, spun by ``rclpy.experimental.EventsExecutor`` (public API)."""
+    _run_node_without_thread(namespace, events=True)
+
+
+RELAYS = {"relay": run_relay, "raw_relay": run_raw_relay, "node_public": run_node_public,
+          "node_events": run_node_events}
 
 # --- orchestration -------------------------------------------------------------------------------
 

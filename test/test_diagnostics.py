@@ -19,6 +19,7 @@ from npts_roll.tools.settings import Settings
 MONO0_NS = 5_000_000_000  # an arbitrary monotonic clock origin
 T0_NS = 1_700_000_000_000_000_000  # stamps: the sensor's clock, far from the host's monotonic one
 MS = 1_000_000
+NS_PER_S_TEST = 1_000_000_000
 LEVEL_Z = (0.0, 0.0, 9.81)  # specific force of a level, FLU-mounted IMU at rest [m/s^2]
 ON_SIDE_Y = (0.0, 9.81, 0.0)  # the IMU on its side: gravity on +y of the sensor
 NO_RATE = (0.0, 0.0, 0.0)
@@ -206,3 +207,18 @@ def test_a_stamp_before_the_epoch_is_received_but_no_lag_or_loss(stamp_ns: int) 
     est = DiagnosticsEstimator(max_lag_s=0.02, now_ns=MONO0_NS)
     assert est.arrive(stamp_ns, MONO0_NS + MS)  # the pipeline counts it as bad_stamp
     assert (est.received, est.lag_drops, est.period.lag_max_ns) == (1, 0, 0)
+
+
+def test_a_sample_with_a_corrupt_stamp_arrived_so_its_slot_is_no_loss() -> None:
+    """100 samples at 1 kHz, the 51st with its stamp's sign bit flipped: 100 received, 1 bad_stamp,
+    and nothing lost: received + lost must add up to what was sent (100), not 101."""
+    est = DiagnosticsEstimator(max_lag_s=0.0, now_ns=MONO0_NS)
+    pipe = Pipeline()
+    stamps, arrivals = steady(100)
+    stamps[50] -= 2**31 * NS_PER_S_TEST
+    feed(est, pipe, stamps, arrivals)
+    report = est.tick(arrivals[-1] + MS, pipe, Settings.defaults())
+    assert report.values[topics.DIAG_REJECTED_PREFIX + "bad_stamp"] == "1"
+    assert report.values["estimate.missing_by_stamp"] == "0"
+    assert report.values[topics.DIAG_DROPPED_PREFIX + "unreported_estimate"] == "0"
+    assert est.received == 100

@@ -98,6 +98,7 @@ class DiagnosticsEstimator:
         self._n_intervals = 0
         self._run_first_ns = 0
         self._run_n = 0
+        self._run_bad = 0  # samples of the open run that came with a corrupt stamp
         self._last_tick_ns = now_ns
 
     # --- per message (IMU path) -------------------------------------------------------------------
@@ -118,8 +119,11 @@ class DiagnosticsEstimator:
         self.received += 1
         if stamp_ns < 0:
             # A corrupt stamp (before the epoch): the pipeline counts it as bad_stamp; it must not
-            # re-arm the lag baseline or break the run of stamps the loss estimate follows.
+            # re-arm the lag baseline or break the run of stamps the loss estimate follows. It came,
+            # so the hole its true stamp leaves in the run is no loss.
             self._last_cb_mono_ns = mono_ns
+            if self._run_n:
+                self._run_bad += 1
             return True
         offset = mono_ns - stamp_ns
         gap = stamp_ns - self._last_rx_stamp_ns
@@ -193,8 +197,9 @@ class DiagnosticsEstimator:
         """
         if self._run_n >= 2 and self._nominal_ns:
             expected = round((self._last_rx_stamp_ns - self._run_first_ns) / self._nominal_ns) + 1
-            self.missed_by_stamp += max(0, expected - self._run_n)
+            self.missed_by_stamp += max(0, expected - self._run_n - self._run_bad)
         self._run_n = 0
+        self._run_bad = 0
 
     @property
     def unreported_estimate(self) -> int:

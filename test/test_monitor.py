@@ -7,11 +7,10 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from test_node import FS_HZ, PSD_ARGS, START_TIMEOUT_S, T0_NS, Harness, NodeProcess, node_command, samples
+from ros_harness import FS_HZ, PSD_ARGS, START_TIMEOUT_S, T0_NS, Harness, NodeProcess, node_command, samples
 
 from npts_roll import topics
 from npts_roll.core.errors import ParameterError
@@ -104,13 +103,6 @@ def test_view_shows_the_band_the_metrics_cover() -> None:
 # --- live ----------------------------------------------------------------------------------------
 
 NS = "/t_mon"
-
-
-@pytest.fixture(scope="module")
-def harness() -> Iterator[Harness]:
-    h = Harness("test_monitor_harness")
-    yield h
-    h.close()
 
 
 def test_monitor_once_sees_every_topic_of_a_running_node(harness: Harness) -> None:

@@ -12,10 +12,9 @@ import signal
 import struct
 import subprocess
 import sys
-import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Iterator
+from itertools import count
 from pathlib import Path
 from typing import Any
 
@@ -23,236 +22,29 @@ import numpy as np
 import pytest
 import yaml
 from numpy.testing import assert_allclose
+from ros_harness import (
+    BIN,
+    FS_HZ,
+    LOSSLESS_ARGS,
+    PSD_ARGS,
+    REPO,
+    START_TIMEOUT_S,
+    T0_NS,
+    Client,
+    Harness,
+    NodeProcess,
+    Outputs,
+    node_command,
+    samples,
+    stamp_ns,
+)
+from ros_harness import after as _after
 
 from npts_roll import topics
 from npts_roll.analysis.monitoring import Monitor
-from npts_roll.core.conditioning import ConditioningConfig
 from npts_roll.core.params import RollParams
 from npts_roll.core.pipeline import Pipeline, Predictions
-from npts_roll.sim.imu_sim import floor_imu
-from npts_roll.sim.roadgen import sines_motion
 from npts_roll.tools.settings import load_params, save_params
-
-REPO = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
-#: Generous: a loaded 2-core machine needs ~5 s to import numba, scipy and rclpy.
-START_TIMEOUT_S = 60.0
-T0_NS = 1_700_000_000_000_000_000
-
-# Sample rate and Welch settings of the tests: fs / nfft = 1 Hz bins, 12 Hz heave dominant.
-FS_HZ = 256.0
-PSD_ARGS = ["psd.nperseg:=128", "psd.noverlap:=64", "psd.nfft:=256", "psd.n_segments:=8", "psd_rate_hz:=5.0"]
-# Reliable and deep enough for a burst of every sample of a test: the comparison must be lossless.
-LOSSLESS_ARGS = ["imu_qos_reliability:=reliable", "imu_qos_depth:=4000", "output_qos_depth:=4000"]
-
-
-# --- the node as a subprocess --------------------------------------------------------------------
-
-
-class NodeProcess:
-    """A roll_node subprocess with its merged stdout/stderr collected by a reader thread."""
-
-    def __init__(self, cmd: Sequence[str]) -> None:
-        # The environment (ROS_DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE from conftest) is inherited
-        # explicitly, so the node shares this test process's private domain.
-        self.proc = subprocess.Popen(list(cmd), env=os.environ.copy(), stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True, cwd=REPO)
-        self.lines: list[str] = []
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in iter(self.proc.stdout.readline, ""):
-            self.lines.append(line)
-
-    @property
-    def output(self) -> str:
-        return "".join(self.lines)
-
-    def wait_for(self, text: str, timeout_s: float = START_TIMEOUT_S) -> None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if any(text in line for line in self.lines):
-                return
-            if self.proc.poll() is not None:
-                self._reader.join(timeout=5)
-                if any(text in line for line in self.lines):
-                    return
-                raise AssertionError(f"node exited with {self.proc.returncode} before {text!r}:\n{self.output}")
-            time.sleep(0.05)
-        raise AssertionError(f"no {text!r} within {timeout_s} s:\n{self.output}")
-
-    def stop(self, sig: int = signal.SIGINT, timeout_s: float = 30.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-        try:
-            code = self.proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(timeout=10)
-            raise AssertionError(f"node ignored signal {sig}:\n{self.output}") from None
-        self._reader.join(timeout=5)
-        return code
-
-
-def node_command(namespace: str, *params: str, params_files: Sequence[Path] = ()) -> list[str]:
-    cmd = [sys.executable, "-m", "npts_roll.ros.node", "--ros-args", "-r", f"__ns:={namespace}"]
-    for path in params_files:
-        cmd += ["--params-file", str(path)]
-    for p in params:
-        cmd += ["-p", p]
-    return cmd
-
-
-# --- this process's side -------------------------------------------------------------------------
-
-
-class Harness:
-    """A test node with one executor; ``spin_until`` drives it from the test thread."""
-
-    def __init__(self, name: str) -> None:
-        import rclpy
-        from rclpy.executors import SingleThreadedExecutor
-
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context)
-        self.node = rclpy.create_node(name, context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-
-    def spin_until(self, done: Callable[[], bool], timeout_s: float, what: str) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not done():
-            if time.monotonic() > deadline:
-                raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-            self.executor.spin_once(timeout_sec=0.02)
-
-    def call(self, future: Any, timeout_s: float = 20.0) -> Any:
-        self.spin_until(future.done, timeout_s, "a service response")
-        return future.result()
-
-    def close(self) -> None:
-        import rclpy
-
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-
-
-@dataclass
-class Outputs:
-    """Everything the node published in one namespace, keyed by stamp where it has one."""
-
-    npts: dict[int, Any] = field(default_factory=dict)
-    patient: dict[int, Any] = field(default_factory=dict)
-    state: dict[int, Any] = field(default_factory=dict)
-    psd: dict[str, Any] = field(default_factory=dict)
-    metrics: list[Any] = field(default_factory=list)
-    diagnostics: list[Any] = field(default_factory=list)
-    duplicates: int = 0
-
-    def clear(self) -> None:
-        self.npts.clear()
-        self.patient.clear()
-        self.state.clear()
-        self.psd.clear()
-        self.metrics.clear()
-        self.diagnostics.clear()
-
-
-def stamp_ns(msg: Any) -> int:
-    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
-
-
-class Client:
-    """Publisher of floor/imu and subscriber of every output of one node namespace."""
-
-    def __init__(self, harness: Harness, namespace: str) -> None:
-        from diagnostic_msgs.msg import DiagnosticArray
-        from geometry_msgs.msg import AccelStamped
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-        from sensor_msgs.msg import Imu, JointState
-        from std_msgs.msg import Float64MultiArray
-
-        self.h = harness
-        self.ns = namespace
-        self.out = Outputs()
-        node = harness.node
-        deep = QoSProfile(depth=4000, reliability=ReliabilityPolicy.RELIABLE)
-        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self.imu_pub = node.create_publisher(Imu, f"{namespace}/{topics.IMU}", deep)
-        self.subs = [
-            node.create_subscription(AccelStamped, f"{namespace}/{topics.NPTS_ACCEL}", self._keyed(self.out.npts), deep),
-            node.create_subscription(AccelStamped, f"{namespace}/{topics.PATIENT_ACCEL}", self._keyed(self.out.patient),
-                                     deep),
-            node.create_subscription(JointState, f"{namespace}/{topics.NPTS_STATE}", self._keyed(self.out.state), deep),
-            node.create_subscription(JointState, f"{namespace}/{topics.VIBRATION_PATIENT}", self.out.metrics.append,
-                                     latched),
-            node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, self._on_diag, 10),
-        ]
-        for key, topic in topics.PSD_TOPICS.items():
-            self.subs.append(node.create_subscription(Float64MultiArray, f"{namespace}/{topic}",
-                                                      lambda m, key=key: self.out.psd.__setitem__(key, m), latched))
-        self.diag_name = topics.diagnostic_name(f"{namespace.strip('/')}/{topics.NODE_NAME}")
-
-    def _keyed(self, store: dict[int, Any]) -> Callable[[Any], None]:
-        def put(msg: Any) -> None:
-            key = stamp_ns(msg)
-            if key in store:
-                self.out.duplicates += 1
-            store[key] = msg
-
-        return put
-
-    def _on_diag(self, msg: Any) -> None:
-        self.out.diagnostics += [s for s in msg.status if s.name == self.diag_name]
-
-    def wait_connected(self, timeout_s: float = START_TIMEOUT_S) -> None:
-        """Discovery both ways: the node subscribes to our IMU and publishes to us."""
-        pubs = [self.subs[i] for i in range(3)]
-        self.h.spin_until(lambda: self.imu_pub.get_subscription_count() >= 1
-                          and all(s.get_publisher_count() >= 1 for s in pubs), timeout_s, f"discovery of {self.ns}")
-        # Fast DDS matches endpoints a little after the counts change; let the reliable link settle.
-        self.h.spin_until(_after(0.3), 2.0, "settling")
-
-    def publish(self, stamps: np.ndarray, acc: np.ndarray, gyro: np.ndarray, frame_id: str = "floor_imu") -> None:
-        from sensor_msgs.msg import Imu
-
-        msg = Imu()
-        msg.header.frame_id = frame_id
-        msg.orientation_covariance[0] = -1.0  # REP-145: no orientation
-        for i in range(stamps.size):
-            s = int(stamps[i])
-            msg.header.stamp.sec = s // 1_000_000_000
-            msg.header.stamp.nanosec = s % 1_000_000_000
-            msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z = (float(v) for v in acc[i])
-            msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z = (float(v) for v in gyro[i])
-            self.imu_pub.publish(msg)
-            if i % 50 == 49:
-                self.h.executor.spin_once(timeout_sec=0.0)
-
-    def latest_diag(self) -> dict[str, str]:
-        return {kv.key: kv.value for kv in self.out.diagnostics[-1].values} if self.out.diagnostics else {}
-
-
-def _after(seconds: float) -> Callable[[], bool]:
-    end = time.monotonic() + seconds
-    return lambda: time.monotonic() >= end
-
-
-def samples(n: int, start_ns: int, *, seed: int = 3, nan_at: Sequence[int] = ()) -> tuple[np.ndarray, np.ndarray,
-                                                                                          np.ndarray]:
-    """Floor IMU samples at FS_HZ: heave 12 Hz dominant, sway 3 Hz, roll 7 Hz (known content)."""
-    t = np.arange(n) / FS_HZ
-    rng = np.random.default_rng(seed)
-    motion = sines_motion(t, heave=[(12.0, 2.0), (30.0, 0.1)], sway=[(3.0, 0.3)], roll=[(7.0, 3.0)], rng=rng)
-    acc, gyro = floor_imu(motion.zdd_m_s2, motion.ydd_m_s2, motion.theta_rad, motion.thetad_rad_s,
-                          ConditioningConfig())
-    acc = acc.copy()
-    for i in nan_at:
-        acc[i, 1] = np.nan
-    stamps = start_ns + np.round(t * 1e9).astype(np.int64)
-    return stamps, acc, gyro
 
 
 def assert_outputs_match(out: Outputs, pred: Predictions, frames: tuple[str, str] = ("npts", "patient")) -> None:
@@ -287,30 +79,33 @@ def decode(msg: Any) -> topics.DecodedPsd:
 
 # --- fixtures ------------------------------------------------------------------------------------
 
-NS = "/t_node"
+#: A namespace per node, so that no test sees another test's node or counts its messages.
+_NAMESPACES = count()
 
 
-@pytest.fixture(scope="module")
-def harness() -> Iterator[Harness]:
-    h = Harness("test_node_harness")
-    yield h
-    h.close()
+@pytest.fixture
+def node_ns() -> str:
+    return f"/t_node_{next(_NAMESPACES)}"
 
 
-@pytest.fixture(scope="module")
-def roll_node() -> Iterator[NodeProcess]:
-    proc = NodeProcess(node_command(NS, *LOSSLESS_ARGS, *PSD_ARGS, "npts_frame_id:=npts_test"))
+@pytest.fixture
+def roll_node(node_ns: str) -> Iterator[NodeProcess]:
+    """A roll_node of this test alone: every count it reports comes from this test's messages,
+    whatever ran before (a node start costs a few seconds; a shared node made the counts depend on
+    the order the tests ran in)."""
+    proc = NodeProcess(node_command(node_ns, *LOSSLESS_ARGS, *PSD_ARGS, "npts_frame_id:=npts_test"))
     yield proc
     if proc.proc.poll() is None:
-        proc.stop(signal.SIGKILL)
+        proc.stop(signal.SIGINT)
 
 
-@pytest.fixture(scope="module")
-def client(harness: Harness, roll_node: NodeProcess) -> Client:
-    c = Client(harness, NS)
+@pytest.fixture
+def client(harness: Harness, node_ns: str, roll_node: NodeProcess) -> Iterator[Client]:
+    c = Client(harness, node_ns)
     roll_node.wait_for("npts_roll roll_node ready")
     c.wait_connected()
-    return c
+    yield c
+    c.close()
 
 
 def param_client(harness: Harness, node_path: str) -> Any:
@@ -347,9 +142,19 @@ def test_every_accepted_sample_is_answered_once_with_the_offline_numbers(client:
     assert d[topics.DIAG_DROPPED_PREFIX + "lag"] == "0"
     assert d["estimate.missing_by_stamp"] == "0"  # rejected is not missing
     assert d[topics.DIAG_DROPPED_PREFIX + "unreported_estimate"] == "0"
-    assert d[topics.DIAG_KEEPS_UP] in ("true", "false")  # timing: not asserted on a shared machine
-    # Per diagnostics period: the period that took the samples reports their processing time.
-    assert max(float(kv.value) for st in client.out.diagnostics for kv in st.values if kv.key == "processing_mean_us") > 0.0
+    # Timing itself is not asserted on a shared machine, but every period's figures must agree with
+    # one another and keeps_up must follow its rule (node.py, _diag_status): nothing dropped for
+    # lag, the mean work per sample under half the stamp interval (1/256 s here), and the IMU
+    # thread busy under 80 % of the period. load = work / period = mean work x samples / period.
+    periods = [({kv.key: kv.value for kv in st.values}, st) for st in client.out.diagnostics]
+    assert any(float(kv[topics.DIAG_INPUT_RATE]) > 0.0 for kv, _ in periods)  # the period(s) that took the batch
+    for kv, st in periods:
+        rate_hz, mean_us, load = float(kv[topics.DIAG_INPUT_RATE]), float(kv["processing_mean_us"]), float(kv["load"])
+        assert (mean_us == 0.0) == (rate_hz == 0.0), kv  # work is measured exactly when samples came
+        assert load == pytest.approx(mean_us * 1e-6 * rate_hz, rel=1e-3, abs=1e-4), kv  # printed rounding only
+        keeps_up = kv[topics.DIAG_DROPPED_PREFIX + "lag"] == "0" and mean_us * 1e-6 < 0.5 / FS_HZ and load < 0.8
+        assert kv[topics.DIAG_KEEPS_UP] == ("true" if keeps_up else "false"), kv
+        assert ("not keeping up" in st.message) == (not keeps_up), st.message
     assert any(s.level == b"\x01" and "nonfinite" in s.message for s in client.out.diagnostics), \
         [s.message for s in client.out.diagnostics]
 
@@ -357,6 +162,7 @@ def test_every_accepted_sample_is_answered_once_with_the_offline_numbers(client:
 def test_spectra_decode_to_their_frequency_axis_units_and_the_offline_values(client: Client) -> None:
     stamps, acc, gyro = samples(N1, T0_NS, nan_at=NAN_AT)
     _, pred = Pipeline().push_batch(stamps, acc, gyro)
+    client.publish(stamps, acc, gyro)
     offline = Monitor(welch=_welch())  # fs estimated from the stamps, as the node does
     offline.push(pred)
     spectra = offline.spectra()
@@ -422,7 +228,7 @@ def _close_all(client: Client, spectra: dict[str, Any]) -> bool:
 def test_invalid_parameters_are_refused_with_the_validators_reason(harness: Harness, client: Client) -> None:
     from rclpy.parameter import Parameter
 
-    pc = param_client(harness, f"{NS}/{topics.NODE_NAME}")
+    pc = param_client(harness, f"{client.ns}/{topics.NODE_NAME}")
     cases = [
         ([Parameter("model.K_n_per_m", value=-1.0)], "K_n_per_m must be > 0"),
         ([Parameter("conditioning.sensor_frame", value="ned")], "sensor_frame must be one of flu, frd"),
@@ -461,7 +267,14 @@ def test_invalid_parameters_are_refused_with_the_validators_reason(harness: Harn
 def test_valid_changes_apply_between_samples_from_equilibrium(harness: Harness, client: Client) -> None:
     from rclpy.parameter import Parameter
 
-    pc = param_client(harness, f"{NS}/{topics.NODE_NAME}")
+    # A run on the default model first, so that the change has a state to restart from.
+    stamps, acc, gyro = samples(300, T0_NS, seed=4)
+    _, before = Pipeline().push_batch(stamps, acc, gyro)
+    client.publish(stamps, acc, gyro)
+    client.h.spin_until(lambda: len(client.out.state) >= len(before), 30.0, "answers with the default model")
+    assert_outputs_match(client.out, before, frames=("npts_test", "patient"))
+
+    pc = param_client(harness, f"{client.ns}/{topics.NODE_NAME}")
     result = harness.call(pc.set_parameters_atomically([
         Parameter("model.K_n_per_m", value=250000.0), Parameter("model.C_ns_per_m", value=1500.0),
         Parameter("model.r_m", value=0.5), Parameter("model.h_m", value=0.7),
@@ -473,7 +286,8 @@ def test_valid_changes_apply_between_samples_from_equilibrium(harness: Harness, 
 
     # The new model answers from the next sample on, restarted from equilibrium.
     client.out.clear()
-    stamps, acc, gyro = samples(300, T0_NS + 100 * 1_000_000_000, seed=5)
+    # Stamps that go on from the first run's (300 / 256 s later) with no gap: only the change restarts.
+    stamps, acc, gyro = samples(300, T0_NS + 1_171_875_000, seed=5)
     params = RollParams(K_n_per_m=250000.0, C_ns_per_m=1500.0, r_m=0.5, h_m=0.7)
     _, pred = Pipeline(params).push_batch(stamps, acc, gyro)
     _, old = Pipeline().push_batch(stamps, acc, gyro)
@@ -488,7 +302,7 @@ def test_changes_while_samples_stream_land_between_samples(harness: Harness, cli
     """The IMU thread answers while the executor applies parameter changes: nothing lost, doubled or torn."""
     from rclpy.parameter import Parameter
 
-    pc = param_client(harness, f"{NS}/{topics.NODE_NAME}")
+    pc = param_client(harness, f"{client.ns}/{topics.NODE_NAME}")
     client.out.clear()
     stamps, acc, gyro = samples(1200, T0_NS + 200 * 1_000_000_000, seed=11)
     futures = []
@@ -511,8 +325,6 @@ def test_undecodable_messages_are_counted_and_the_node_goes_on(client: Client) -
     from sensor_msgs.msg import Imu
 
     h = client.h
-    before = int(client.latest_diag().get(topics.DIAG_REJECTED_PREFIX + "undecodable", "0"))
-    client.out.clear()
     stamps, acc, gyro = samples(40, T0_NS + 50 * 1_000_000_000, seed=8)
     client.publish(stamps[:20], acc[:20], gyro[:20])
     good = bytes(serialize_message(Imu()))
@@ -523,7 +335,7 @@ def test_undecodable_messages_are_counted_and_the_node_goes_on(client: Client) -
     client.publish(stamps[20:], acc[20:], gyro[20:])
     h.spin_until(lambda: len(client.out.patient) >= 40, 30.0, "answers around the bad messages")
     assert sorted(client.out.patient) == [int(s) for s in stamps]
-    h.spin_until(lambda: client.latest_diag().get(topics.DIAG_REJECTED_PREFIX + "undecodable") == str(before + 3), 10.0,
+    h.spin_until(lambda: client.latest_diag().get(topics.DIAG_REJECTED_PREFIX + "undecodable") == "3", 10.0,
                  "the bad messages counted")
     # The WARN names the last reason.
     assert any("floor/imu messages not decodable" in s.message and "carries past the int32 seconds" in s.message
@@ -808,12 +620,22 @@ def test_samples_missing_between_stamps_are_counted_through_stamp_jitter(harness
 
 
 def test_sigint_exits_cleanly_with_a_final_report(roll_node: NodeProcess, client: Client) -> None:
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import Imu
+
+    nan_at = (10, 20, 30)
+    stamps, acc, gyro = samples(300, T0_NS, seed=12, nan_at=nan_at)
+    client.publish(stamps, acc, gyro)
+    good = bytes(serialize_message(Imu()))
+    client.imu_pub.publish(good[:40])  # truncated twice: undecodable
+    client.imu_pub.publish(good[:30])
+    # This node's messages alone: 300 samples and 2 broken messages received; of the samples, the
+    # 3 NaN ones rejected and the other 297 answered.
+    client.h.spin_until(lambda: client.latest_diag().get(topics.DIAG_RECEIVED) == "302", 20.0, "every message taken")
     code = roll_node.stop(signal.SIGINT)
     assert code == 0, roll_node.output
-    # Every message the tests above sent: 1024 + 300 + 1200 samples, 40 + 3 bad messages, 60 samples.
-    received, answered = N1 + 300 + 1200 + 43 + 60, N1 + 300 - len(NAN_AT) + 1200 + 40 + 60
-    assert f"npts_roll roll_node stopped: received {received}, answered {answered}, rejected nonfinite 3, undecodable 3," \
-        in roll_node.output
+    assert "npts_roll roll_node stopped: received 302, answered 297, rejected nonfinite 3, undecodable 2," \
+        in roll_node.output, roll_node.output
     assert "Traceback" not in roll_node.output
 
 

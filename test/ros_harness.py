@@ -1,0 +1,253 @@
+"""The roll_node harness shared by the ROS test files: the node as a subprocess, this process's
+side (one rclpy context and executor), a client of one node namespace, and floor IMU samples of
+known content.
+
+A helper module, not a test file: test files import it, never each other.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from npts_roll import topics
+from npts_roll.core.conditioning import ConditioningConfig
+from npts_roll.sim.imu_sim import floor_imu
+from npts_roll.sim.roadgen import sines_motion
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+#: Generous: a loaded 2-core machine needs ~5 s to import numba, scipy and rclpy.
+START_TIMEOUT_S = 60.0
+T0_NS = 1_700_000_000_000_000_000
+
+# Sample rate and Welch settings of the tests: fs / nfft = 1 Hz bins, 12 Hz heave dominant.
+FS_HZ = 256.0
+PSD_ARGS = ["psd.nperseg:=128", "psd.noverlap:=64", "psd.nfft:=256", "psd.n_segments:=8", "psd_rate_hz:=5.0"]
+# Reliable and deep enough for a burst of every sample of a test: the comparison must be lossless.
+LOSSLESS_ARGS = ["imu_qos_reliability:=reliable", "imu_qos_depth:=4000", "output_qos_depth:=4000"]
+
+
+# --- the node as a subprocess --------------------------------------------------------------------
+
+
+class NodeProcess:
+    """A roll_node subprocess with its merged stdout/stderr collected by a reader thread."""
+
+    def __init__(self, cmd: Sequence[str]) -> None:
+        # The environment (ROS_DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE from conftest) is inherited
+        # explicitly, so the node shares this test process's private domain.
+        self.proc = subprocess.Popen(list(cmd), env=os.environ.copy(), stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, text=True, cwd=REPO)
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in iter(self.proc.stdout.readline, ""):
+            self.lines.append(line)
+
+    @property
+    def output(self) -> str:
+        return "".join(self.lines)
+
+    def wait_for(self, text: str, timeout_s: float = START_TIMEOUT_S) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if any(text in line for line in self.lines):
+                return
+            if self.proc.poll() is not None:
+                self._reader.join(timeout=5)
+                if any(text in line for line in self.lines):
+                    return
+                raise AssertionError(f"node exited with {self.proc.returncode} before {text!r}:\n{self.output}")
+            time.sleep(0.05)
+        raise AssertionError(f"no {text!r} within {timeout_s} s:\n{self.output}")
+
+    def stop(self, sig: int = signal.SIGINT, timeout_s: float = 30.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        try:
+            code = self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+            raise AssertionError(f"node ignored signal {sig}:\n{self.output}") from None
+        self._reader.join(timeout=5)
+        return code
+
+
+def node_command(namespace: str, *params: str, params_files: Sequence[Path] = ()) -> list[str]:
+    cmd = [sys.executable, "-m", "npts_roll.ros.node", "--ros-args", "-r", f"__ns:={namespace}"]
+    for path in params_files:
+        cmd += ["--params-file", str(path)]
+    for p in params:
+        cmd += ["-p", p]
+    return cmd
+
+
+# --- this process's side -------------------------------------------------------------------------
+
+
+class Harness:
+    """A test node with one executor; ``spin_until`` drives it from the test thread."""
+
+    def __init__(self, name: str) -> None:
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def spin_until(self, done: Callable[[], bool], timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not done():
+            if time.monotonic() > deadline:
+                raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+            self.executor.spin_once(timeout_sec=0.02)
+
+    def call(self, future: Any, timeout_s: float = 20.0) -> Any:
+        self.spin_until(future.done, timeout_s, "a service response")
+        return future.result()
+
+    def close(self) -> None:
+        import rclpy
+
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+@dataclass
+class Outputs:
+    """Everything the node published in one namespace, keyed by stamp where it has one."""
+
+    npts: dict[int, Any] = field(default_factory=dict)
+    patient: dict[int, Any] = field(default_factory=dict)
+    state: dict[int, Any] = field(default_factory=dict)
+    psd: dict[str, Any] = field(default_factory=dict)
+    metrics: list[Any] = field(default_factory=list)
+    diagnostics: list[Any] = field(default_factory=list)
+    duplicates: int = 0
+
+    def clear(self) -> None:
+        self.npts.clear()
+        self.patient.clear()
+        self.state.clear()
+        self.psd.clear()
+        self.metrics.clear()
+        self.diagnostics.clear()
+
+
+def stamp_ns(msg: Any) -> int:
+    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+
+class Client:
+    """Publisher of floor/imu and subscriber of every output of one node namespace."""
+
+    def __init__(self, harness: Harness, namespace: str) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import AccelStamped
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import Imu, JointState
+        from std_msgs.msg import Float64MultiArray
+
+        self.h = harness
+        self.ns = namespace
+        self.out = Outputs()
+        node = harness.node
+        deep = QoSProfile(depth=4000, reliability=ReliabilityPolicy.RELIABLE)
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.imu_pub = node.create_publisher(Imu, f"{namespace}/{topics.IMU}", deep)
+        self.subs = [
+            node.create_subscription(AccelStamped, f"{namespace}/{topics.NPTS_ACCEL}", self._keyed(self.out.npts), deep),
+            node.create_subscription(AccelStamped, f"{namespace}/{topics.PATIENT_ACCEL}", self._keyed(self.out.patient),
+                                     deep),
+            node.create_subscription(JointState, f"{namespace}/{topics.NPTS_STATE}", self._keyed(self.out.state), deep),
+            node.create_subscription(JointState, f"{namespace}/{topics.VIBRATION_PATIENT}", self.out.metrics.append,
+                                     latched),
+            node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, self._on_diag, 10),
+        ]
+        for key, topic in topics.PSD_TOPICS.items():
+            self.subs.append(node.create_subscription(Float64MultiArray, f"{namespace}/{topic}",
+                                                      lambda m, key=key: self.out.psd.__setitem__(key, m), latched))
+        self.diag_name = topics.diagnostic_name(f"{namespace.strip('/')}/{topics.NODE_NAME}")
+
+    def _keyed(self, store: dict[int, Any]) -> Callable[[Any], None]:
+        def put(msg: Any) -> None:
+            key = stamp_ns(msg)
+            if key in store:
+                self.out.duplicates += 1
+            store[key] = msg
+
+        return put
+
+    def _on_diag(self, msg: Any) -> None:
+        self.out.diagnostics += [s for s in msg.status if s.name == self.diag_name]
+
+    def wait_connected(self, timeout_s: float = START_TIMEOUT_S) -> None:
+        """Discovery both ways: the node subscribes to our IMU and publishes to us."""
+        pubs = [self.subs[i] for i in range(3)]
+        self.h.spin_until(lambda: self.imu_pub.get_subscription_count() >= 1
+                          and all(s.get_publisher_count() >= 1 for s in pubs), timeout_s, f"discovery of {self.ns}")
+        # Fast DDS matches endpoints a little after the counts change; let the reliable link settle.
+        self.h.spin_until(after(0.3), 2.0, "settling")
+
+    def publish(self, stamps: np.ndarray, acc: np.ndarray, gyro: np.ndarray, frame_id: str = "floor_imu") -> None:
+        from sensor_msgs.msg import Imu
+
+        msg = Imu()
+        msg.header.frame_id = frame_id
+        msg.orientation_covariance[0] = -1.0  # REP-145: no orientation
+        for i in range(stamps.size):
+            s = int(stamps[i])
+            msg.header.stamp.sec = s // 1_000_000_000
+            msg.header.stamp.nanosec = s % 1_000_000_000
+            msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z = (float(v) for v in acc[i])
+            msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z = (float(v) for v in gyro[i])
+            self.imu_pub.publish(msg)
+            if i % 50 == 49:
+                self.h.executor.spin_once(timeout_sec=0.0)
+
+    def close(self) -> None:
+        """Drop this client's endpoints from the shared harness node (a client per test)."""
+        for sub in self.subs:
+            self.h.node.destroy_subscription(sub)
+        self.h.node.destroy_publisher(self.imu_pub)
+
+    def latest_diag(self) -> dict[str, str]:
+        return {kv.key: kv.value for kv in self.out.diagnostics[-1].values} if self.out.diagnostics else {}
+
+
+def after(seconds: float) -> Callable[[], bool]:
+    end = time.monotonic() + seconds
+    return lambda: time.monotonic() >= end
+
+
+def samples(n: int, start_ns: int, *, seed: int = 3, nan_at: Sequence[int] = ()) -> tuple[np.ndarray, np.ndarray,
+                                                                                          np.ndarray]:
+    """Floor IMU samples at FS_HZ: heave 12 Hz dominant, sway 3 Hz, roll 7 Hz (known content)."""
+    t = np.arange(n) / FS_HZ
+    rng = np.random.default_rng(seed)
+    motion = sines_motion(t, heave=[(12.0, 2.0), (30.0, 0.1)], sway=[(3.0, 0.3)], roll=[(7.0, 3.0)], rng=rng)
+    acc, gyro = floor_imu(motion.zdd_m_s2, motion.ydd_m_s2, motion.theta_rad, motion.thetad_rad_s,
+                          ConditioningConfig())
+    acc = acc.copy()
+    for i in nan_at:
+        acc[i, 1] = np.nan
+    stamps = start_ns + np.round(t * 1e9).astype(np.int64)
+    return stamps, acc, gyro

@@ -499,7 +499,6 @@ def test_writer_aborts_on_error_and_leaves_nothing(tmp_path: Path) -> None:
 
 #: rosbag2-written bags kept in the repo (see test/data/rosbag2-interop/PROVENANCE.md).
 INTEROP = Path(__file__).resolve().parent / "data" / "rosbag2-interop"
-needs_interop = pytest.mark.skipif(not INTEROP.is_dir(), reason="test/data/rosbag2-interop is missing from this checkout")
 
 #: Bags under the interop folder that are *meant* to fail, with the reason.
 EXPECTED_UNREADABLE = {
@@ -514,12 +513,19 @@ def _interop_dirs() -> Iterator[str]:
         yield meta.parent.relative_to(INTEROP).as_posix()
 
 
+def test_the_rosbag2_bags_are_in_the_repo() -> None:
+    """Kept in test/data so that a fresh clone runs every interop test: an empty folder would turn the
+    parametrised tests below into a silent empty set."""
+    dirs = set(_interop_dirs())
+    assert len(dirs) == 28, sorted(dirs)  # the bag directories PROVENANCE.md lists, as copied
+    assert set(EXPECTED_UNREADABLE) <= dirs
+
+
 def _metadata_counts(bag_dir: Path) -> dict[str, int]:
     info = yaml.safe_load((bag_dir / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     return {t["topic_metadata"]["name"]: int(t["message_count"]) for t in info["topics_with_message_count"]}
 
 
-@needs_interop
 @pytest.mark.parametrize("rel", [r for r in _interop_dirs() if r not in EXPECTED_UNREADABLE])
 def test_rosbag2_written_bags_read_as_their_metadata_states(rel: str) -> None:
     bag_dir = INTEROP / rel
@@ -543,20 +549,17 @@ def test_rosbag2_written_bags_read_as_their_metadata_states(rel: str) -> None:
             bags.find_imu_topic(source)
 
 
-@needs_interop
 @pytest.mark.parametrize("rel", sorted(EXPECTED_UNREADABLE))
 def test_rosbag2_bags_meant_to_fail_give_one_line_bag_errors(rel: str) -> None:
     assert "cannot read bag" in _one_line_bag_error(INTEROP / rel, allow_empty=True)
 
 
-@needs_interop
 def test_rosbag2_empty_bag_is_reported_as_empty() -> None:
     text = _one_line_bag_error(INTEROP / "head/ros2bag/test/resources/empty_bag")
     assert "holds no messages" in text
     assert "/rosout [rcl_interfaces/msg/Log]" in text
 
 
-@needs_interop
 @pytest.mark.parametrize(
     "rel",
     [
@@ -569,8 +572,7 @@ def test_rosbag2_empty_bag_is_reported_as_empty() -> None:
 )
 def test_rosbag2_written_bare_files_read_as_their_index_states(rel: str) -> None:
     path = INTEROP / rel
-    if not path.exists():
-        pytest.skip(f"{rel} is not in this copy of the interop bags")
+    assert path.exists(), f"{rel} is missing from test/data/rosbag2-interop (kept in the repo)"
     with bags.open_bag(path, allow_empty=True) as source:
         counts = source.topic_message_counts()
         read: dict[str, int] = {}

@@ -163,13 +163,20 @@ def _assert_no_roll_outputs(summary: dict[str, object]) -> None:
     peaks = summary["psd_peak_hz"]
     assert peaks["npts_roll"] is None  # type: ignore[index]
     assert summary["iso2631"]["patient_lateral"] is None  # type: ignore[index]
-    # The heave sine at 8 Hz is measured and predicted (bins of 400/1024 Hz).
-    assert abs(peaks["floor_vertical"] - 8.0) < 0.4 and peaks["npts_vertical"] is not None  # type: ignore[index]
-    assert summary["iso2631"]["patient_vertical"]["a_w_rms_m_s2"] > 0.5  # type: ignore[index]
+    # The heave sine at 8 Hz is measured and predicted: the bin nearest 8 Hz, 20 bins of 400/1024 Hz
+    # (8 Hz is 20.48 bins), is where the floor and the NPTS spectra peak.
+    assert peaks["floor_vertical"] == peaks["npts_vertical"] == 20 * 400.0 / 1024  # type: ignore[index]
+    # One settled sine: a_w is the patient's unweighted r.m.s. times Wk at 8 Hz, 1.037 (ISO 8041
+    # table, 7.943 Hz); 2 % for the start-up transient of a 10 s record.
+    assert summary["iso2631"]["patient_vertical"]["a_w_rms_m_s2"] == pytest.approx(  # type: ignore[index]
+        1.037 * summary["patient_vertical_rms_m_s2"], rel=0.02)  # type: ignore[operator]
     channels = summary["measured_channels"]
     assert channels["roll"] is False and channels["heave"] is True  # type: ignore[index]
     assert "npts_roll" in channels["outputs_not_measured"]  # type: ignore[index]
-    assert summary["patient_lateral_rms_m_s2"] is None and summary["floor_vertical_rms_m_s2"] > 0.5  # type: ignore[operator]
+    # The floor's heave is the 1 m/s^2 sine alone (gravity removed): r.m.s. 1/sqrt(2); 1 % for the
+    # high-pass's start-up.
+    assert summary["patient_lateral_rms_m_s2"] is None
+    assert summary["floor_vertical_rms_m_s2"] == pytest.approx(1 / math.sqrt(2), rel=0.01)
 
 
 def test_offline_csv_without_gyro_nulls_roll_outputs_and_prints_nothing_else(tmp_path: Path) -> None:
@@ -194,7 +201,7 @@ def test_a_single_accelerometer_axis_gives_heave_only(tmp_path: Path) -> None:
     assert (channels["heave"], channels["sway"], channels["roll"]) == (True, False, True)  # type: ignore[index]
     assert summary["psd_peak_hz"]["npts_roll"] is None  # type: ignore[index]
     assert summary["iso2631"]["patient_lateral"] is None  # type: ignore[index]
-    assert summary["psd_peak_hz"]["patient_vertical"] is not None  # type: ignore[index]
+    assert summary["psd_peak_hz"]["patient_vertical"] == 20 * 400.0 / 1024  # the bin nearest the 8 Hz heave  # type: ignore[index]
 
 
 def test_make_bag_from_csv_keeps_values_and_what_was_not_measured(tmp_path: Path) -> None:

@@ -141,7 +141,10 @@ def assert_complete_or_absent(out: Path) -> bool:
     with open_bag(out / "predictions.mcap") as src:
         counts = src.topic_message_counts()
     assert counts["/patient/accel"] == summary["answered"]
-    assert np.loadtxt(out / "psd.csv", delimiter=",", skiprows=1).shape[0] > 0
+    # One-sided Welch spectra: nfft / 2 + 1 rows, from 0 Hz to Nyquist.
+    psd = np.loadtxt(out / "psd.csv", delimiter=",", skiprows=1)
+    assert psd.shape[0] == summary["welch"]["nfft"] // 2 + 1
+    assert psd[-1, 0] == pytest.approx(summary["fs_hz"] / 2, rel=1e-7)  # psd.csv keeps 8 digits
     assert (out / "report.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     return True
 

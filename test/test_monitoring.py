@@ -46,7 +46,11 @@ def test_rate_is_estimated_and_exposure_is_reported() -> None:
     rms = np.sqrt(np.mean(pred.patient_vertical_m_s2**2))
     # Wk at 8.2 Hz is ~1.03 (ISO 8041): the weighted r.m.s. is close to the unweighted one.
     assert exp["patient_vertical"].a_w_rms_m_s2 == pytest.approx(rms, rel=0.08)
-    assert exp["patient_vertical"].vdv_m_s175 > 0 and exp["patient_lateral"].duration_s == pytest.approx(20.0, abs=0.01)
+    # A settled sine: over whole periods mean(sin^4) = 3/8 and mean(sin^2) = 1/2, so
+    # VDV = (3/8 A^4 T)^(1/4) = 1.5^(1/4) a_w T^(1/4); 2 % for the start-up transient.
+    vertical = exp["patient_vertical"]
+    assert vertical.vdv_m_s175 == pytest.approx(1.5**0.25 * vertical.a_w_rms_m_s2 * vertical.duration_s**0.25, rel=0.02)
+    assert exp["patient_lateral"].duration_s == pytest.approx(20.0, abs=0.01)
 
 
 def test_a_model_restart_restarts_the_spectral_window() -> None:

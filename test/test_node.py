@@ -671,7 +671,11 @@ def test_at_50_hz_the_metrics_carry_their_band_limit_and_the_log_says_so_once(
         offline = Monitor()
         offline.push(Pipeline().push_batch(stamps, acc, np.zeros((n, 3)))[1])
         ref = offline.exposure()["patient_vertical"]
-        assert ref is not None and ref.a_w_rms_m_s2 > 0.0
+        # A settled 4 Hz sine: a_w is the unweighted r.m.s. times Wk near 4 Hz, 0.9648 (ISO 8041
+        # table, 3.981 Hz); 2 % for the start-up transient of a 30 s record.
+        _, pred = Pipeline().push_batch(stamps, acc, np.zeros((n, 3)))
+        assert ref is not None
+        assert ref.a_w_rms_m_s2 == pytest.approx(0.9648 * float(np.std(pred.patient_vertical_m_s2)), rel=0.02)
         assert values["vertical.a_w_rms_m_s2"] == pytest.approx(ref.a_w_rms_m_s2, rel=1e-9)
         assert node.monitor is not None and node.monitor.fs_hz == pytest.approx(50.0, rel=1e-12)
         psd = node._psd_msgs["floor_vertical"]
@@ -738,7 +742,7 @@ def test_a_negative_stamp_over_dds_is_counted_and_a_heave_sine_keeps_its_sign(ha
                 harness.executor.spin_once(timeout_sec=0.0)
         harness.spin_until(lambda: len(got) >= n - 1, 30.0, "the answers")
         harness.spin_until(_after(0.3), 1.0, "stragglers")
-        assert len(got) == n - 1 and min(got) >= 0 and int(stamps[1000]) not in got
+        assert sorted(got) == [int(s) for i, s in enumerate(stamps) if i != 1000]  # all but the bad one
         with node._locked():
             status = node._diag_status()
         kv = {k.key: k.value for k in status.values}

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from npts_roll.analysis.iso2631 import magnitude
 from npts_roll.core.params import RollParams
 from npts_roll.core.pipeline import Pipeline
 from npts_roll.io.bags import open_bag, read_imu, write_bag
@@ -26,8 +27,10 @@ def cli(*args: str) -> subprocess.CompletedProcess[str]:
 
 def test_offline_replay_of_the_bundled_bag_writes_everything_and_loses_nothing(tmp_path: Path) -> None:
     summary = offline(BUNDLED, tmp_path / "out")
-    for name in ("predictions.mcap", "psd.csv", "summary.json", "report.png"):
-        assert (tmp_path / "out" / name).stat().st_size > 0, name
+    # The files hold what they claim: summary.json the summary returned, report.png a PNG (its
+    # signature, PNG spec 5.2); psd.csv and predictions.mcap are read back below.
+    assert json.loads((tmp_path / "out" / "summary.json").read_text()) == json.loads(json.dumps(summary))
+    assert (tmp_path / "out" / "report.png").read_bytes()[:8] == PNG_SIGNATURE
     assert summary["messages_read"] == summary["answered"] + sum(summary["rejected"].values())  # type: ignore[union-attr,operator,arg-type]
     assert summary["unaccounted"] == 0
     assert summary["outputs_written"] == 3 * summary["answered"]  # type: ignore[operator]
@@ -37,7 +40,6 @@ def test_offline_replay_of_the_bundled_bag_writes_everything_and_loses_nothing(t
     # The measured channels of the bag (same model, same parameters) peak at the same place.
     assert abs(summary["measured_psd_peak_hz"]["patient_vertical"] - peaks["patient_vertical"]) < 0.6  # type: ignore[index]
     iso = summary["iso2631"]["patient_vertical"]  # type: ignore[index]
-    assert iso["a_w_rms_m_s2"] > 0 and iso["vdv_m_s175"] > 0
     # predictions.mcap holds exactly the pipeline's answers.
     with open_bag(tmp_path / "out" / "predictions.mcap") as src:
         counts = src.topic_message_counts()
@@ -55,6 +57,25 @@ def test_offline_replay_of_the_bundled_bag_writes_everything_and_loses_nothing(t
     assert summary["band_limit_hz"] == 80.0 and summary["warnings"] == []
     assert summary["floor_vertical_rms_m_s2"] == pytest.approx(float(np.std(pred.floor_vertical_m_s2)), rel=1e-9)
     assert summary["patient_vertical_rms_m_s2"] == pytest.approx(float(np.std(pred.patient_vertical_m_s2)), rel=1e-9)
+    # a_w and VDV against the analog Wk applied in the frequency domain (no digital filter, no
+    # streaming meter): 1 % for the digital-analog difference and the record's edges.
+    weighted = _weighted_by_fft(pred.patient_vertical_m_s2, 500.0, "Wk")
+    assert iso["a_w_rms_m_s2"] == pytest.approx(float(np.sqrt(np.mean(weighted**2))), rel=0.01)
+    assert iso["vdv_m_s175"] == pytest.approx(float(np.sum(weighted**4) / 500.0) ** 0.25, rel=0.01)
+
+
+#: The first eight bytes of every PNG file (PNG specification, section 5.2).
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _weighted_by_fft(x: np.ndarray, fs_hz: float, weighting: str) -> np.ndarray:
+    """``x`` (mean removed) through the analog ISO 2631-1 weighting H(j 2 pi f), applied to its DFT."""
+    from npts_roll.analysis.iso2631 import analog_weighting
+
+    spectrum = np.fft.rfft(x - np.mean(x))
+    s = 2j * np.pi * np.fft.rfftfreq(x.size, 1.0 / fs_hz)
+    b, a = analog_weighting(weighting)
+    return np.fft.irfft(spectrum * np.polyval(b, s) / np.polyval(a, s), x.size)
 
 
 def test_bad_samples_in_a_bag_are_counted_not_lost(tmp_path: Path) -> None:
@@ -94,8 +115,6 @@ def test_unusable_bags_are_one_line_errors(tmp_path: Path, make, fragment: str) 
 
 def test_a_real_rosbag2_bag_without_imu_names_what_it_has(tmp_path: Path) -> None:
     talker = SHARED / "head" / "rosbag2_py" / "test" / "resources" / "mcap" / "talker"
-    if not talker.exists():
-        pytest.skip(f"rosbag2 interop data not found at {SHARED}")
     out = cli("replay", str(talker), "--offline", "--out", str(tmp_path / "o"))
     assert out.returncode == 2
     assert "/topic" in out.stderr and "Imu" in out.stderr
@@ -103,8 +122,6 @@ def test_a_real_rosbag2_bag_without_imu_names_what_it_has(tmp_path: Path) -> Non
 
 def test_a_real_empty_rosbag2_bag_is_a_clear_error(tmp_path: Path) -> None:
     empty = SHARED / "head" / "ros2bag" / "test" / "resources" / "empty_bag"
-    if not empty.exists():
-        pytest.skip(f"rosbag2 interop data not found at {SHARED}")
     import shutil
 
     copy = tmp_path / "empty_bag"
@@ -124,7 +141,8 @@ def test_demo_command_line_prints_summary_and_only_the_files_written(tmp_path: P
     out = cli("replay", str(BUNDLED), "--offline", "--out", str(tmp_path / "demo"), "--no-plot")
     assert out.returncode == 0, out.stderr
     head = out.stdout[: out.stdout.rindex("}") + 1]
-    assert json.loads(head)["answered"] > 0
+    with open_bag(BUNDLED) as src:  # the bag's own index: every floor IMU message is a good sample
+        assert json.loads(head)["answered"] == src.topic_message_counts()["/floor/imu"] == 30_000  # 500 Hz, 60 s
     # The bundled bag is 500 Hz: the whole ISO band, no warning.
     assert json.loads(head)["band_limit_hz"] == 80.0
     assert "warning" not in out.stderr
@@ -160,23 +178,35 @@ def test_real_slow_bags_give_predictions_spectra_to_nyquist_and_band_limited_met
         iso = summary["iso2631"][axis]
         assert iso["band_limit_hz"] == summary["band_limit_hz"] and iso["full_band"] is False
         for key in ("a_w_rms_m_s2", "vdv_m_s175", "mtvv_exp_m_s2", "crest_factor"):
-            assert np.isfinite(iso[key]) and iso[key] > 0.0, (axis, key)
+            assert np.isfinite(iso[key]), (axis, key)
+        # What ISO 2631-1 defines and what must hold for any signal: crest factor = peak / a_w
+        # (6.2.1); VDV^4 = integral of a^4 >= (integral of a^2)^2 / T (Cauchy-Schwarz), so
+        # VDV >= a_w T^(1/4); a running r.m.s. never exceeds the peak; and by Parseval a_w is at
+        # most the weighting's largest gain times the unweighted r.m.s. (2 % for the start-up).
+        assert iso["crest_factor"] == pytest.approx(iso["peak_m_s2"] / iso["a_w_rms_m_s2"], rel=1e-12)
+        assert iso["vdv_m_s175"] >= iso["a_w_rms_m_s2"] * iso["duration_s"] ** 0.25
+        assert iso["mtvv_exp_m_s2"] <= iso["peak_m_s2"]
+        gain = float(np.max(magnitude(iso["weighting"], np.geomspace(0.1, 400.0, 20_000))))  # Wk 1.054, Wd 1.013
+        assert iso["a_w_rms_m_s2"] <= 1.02 * gain * summary[f"{axis}_rms_m_s2"], (axis, iso, gain)
     # The PSD axis reaches Nyquist, in summary.json and in psd.csv.
     psd = np.loadtxt(out_dir / "psd.csv", delimiter=",", skiprows=1)
     assert summary["psd_max_frequency_hz"] == pytest.approx(summary["fs_hz"] / 2, rel=1e-12)
     assert psd[-1, 0] == pytest.approx(summary["fs_hz"] / 2, rel=1e-7)  # psd.csv keeps 8 digits
     assert np.all(np.isfinite(psd)) and np.all(psd[1:, 1:] > 0.0)
     assert summary["welch"]["rule"] in ("configured", "shortened") and summary["welch"]["reason"]
-    # Floor and unweighted patient r.m.s., mean removed, from the predictions written.
-    assert np.isfinite(summary["floor_vertical_rms_m_s2"]) and summary["floor_vertical_rms_m_s2"] > 0.0
-    assert summary["patient_vertical_rms_m_s2"] > 0.0
+    # The floor's vertical with the default mounting (FLU, no rotation) is the sensor's z, high-passed
+    # at 0.05 Hz: its r.m.s. is the raw z's standard deviation, less the slow part the high-pass
+    # removes (a few % here).
+    with open_bag(REAL / bag) as src:
+        raw_z = read_imu(src, "/imu/data").imu.linear_acceleration[:, 2]
+    assert summary["floor_vertical_rms_m_s2"] == pytest.approx(float(np.std(raw_z)), rel=0.06)
     # The band warning, once, on stderr and in summary.json.
     assert out.stderr.count(BAND_WARNING) == 1, out.stderr
     assert sum(BAND_WARNING in w for w in summary["warnings"]) == 1
     assert f"0.5-{summary['band_limit_hz']:.3g} Hz" in out.stderr
     named = _named_paths(out.stdout)
     assert set(named) == {"summary", "psd"} | ({"report"}) | (set() if extra else {"predictions"})
-    assert (out_dir / "report.png").stat().st_size > 0
+    assert (out_dir / "report.png").read_bytes()[:8] == PNG_SIGNATURE
 
 
 def _subsampled(tmp_path: Path, step_ms: list[int], n: int, *, duration_s: float) -> Path:
@@ -250,7 +280,7 @@ def test_below_20_hz_there_are_predictions_and_spectra_but_no_metrics(tmp_path: 
     assert summary["band_limit_hz"] is None
     assert summary["psd_max_frequency_hz"] == pytest.approx(5.0, rel=1e-12)
     assert out.stderr.count("no ISO 2631-1 metrics") == 1 and "Traceback" not in out.stderr
-    assert (tmp_path / "out" / "report.png").stat().st_size > 0
+    assert (tmp_path / "out" / "report.png").read_bytes()[:8] == PNG_SIGNATURE
 
 
 def test_progress_shows_on_a_terminal_and_stays_quiet_in_a_pipe(tmp_path: Path) -> None:

@@ -228,12 +228,15 @@ def test_static_gains_have_sae_signs() -> None:
     # Right tyres lower: right side down is positive roll; the floor (above the roll axis)
     # moves right, and a mount left of centre rises (z negative) relative to the heave.
     right = gain @ np.array([0.0, 0.01, 0.0, 0.01])
-    assert right[theta] > 0.0
+    assert right[theta] > 0.0  # the sign is the convention under test
     assert_allclose(right[y], 0.25 * right[theta], rtol=1e-12)
-    assert right[z] < 0.005
+    # The centre goes down half the 1 cm; the mount 0.2 m left of it rises by 0.2 m x roll.
+    assert_allclose(right[z], 0.005 - 0.2 * right[theta], rtol=1e-9)
     # Rear tyres lower: nose up (positive pitch); a mount behind the CG goes down more.
     rear = gain @ np.array([0.0, 0.0, 0.01, 0.01])
-    assert rear[z] > 0.0
+    # Held still, the body lies on the road's plane: 0 at the front axle, 1 cm at the rear one, so
+    # a point 0.7 m behind the CG (cg_to_front + 0.7 m behind the front axle) is that share of 1 cm.
+    assert_allclose(rear[z], 0.01 * (veh.cg_to_front_axle_m + 0.7) / veh.wheelbase_m, rtol=1e-9)
     assert_allclose(rear[theta], 0.0, atol=1e-12)
 
 

@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from npts_roll import topics
 from npts_roll.core.conditioning import ConditioningConfig
+from npts_roll.io import topics
 from npts_roll.sim.imu_sim import floor_imu
 from npts_roll.sim.roadgen import sines_motion
 

@@ -40,10 +40,10 @@ from ros_harness import (
 )
 from ros_harness import after as _after
 
-from npts_roll import topics
 from npts_roll.analysis.monitoring import Monitor
 from npts_roll.core.params import RollParams
 from npts_roll.core.pipeline import Pipeline, Predictions
+from npts_roll.io import topics
 from npts_roll.tools.settings import load_params, save_params
 
 

@@ -65,11 +65,11 @@ def test_simulate_writes_one_row_per_sample_matching_the_library(tmp_path) -> No
         ("t,z,zd,ydd,theta,thetad\n0,0,0,0,0,0\n1,x,0,0,0,0\n", ":3: not a number"),
     ],
 )
-def test_malformed_input_gets_a_one_line_error_and_nonzero_exit(tmp_path, content: str, fragment: str) -> None:
+def test_malformed_input_gets_a_one_line_error_and_exit_2(tmp_path, content: str, fragment: str) -> None:
     src = tmp_path / "in.csv"
     src.write_text(content)
     out = cli("simulate", "--floor", str(src), "--out", str(tmp_path / "o.csv"))
-    assert out.returncode != 0
+    assert out.returncode == 2  # the CLI's code for an error the user can fix (cli/main.py)
     assert fragment in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
     assert "Traceback" not in out.stderr

@@ -429,9 +429,9 @@ def test_live_replay_honours_ros_args_remapping(tmp_path: Path, bags: dict[str, 
         rclpy.try_shutdown(context=context)
     assert out.returncode == 0, out.stderr
     assert got["original"] == []
-    # What arrived is the bag's messages, in order, on the remapped name.
-    n = len(got["remapped"])
-    assert n >= 100 and got["remapped"] == [int(s) for s in short.stamp_ns[:n]]
+    # What arrived is the bag's 200 messages, all of them (a reliable subscriber, and the player
+    # waits until every reliable subscriber acknowledged the last), in order, on the remapped name.
+    assert got["remapped"] == [int(s) for s in short.stamp_ns]
 
 
 def test_fit_reads_the_floor_imu_with_the_files_mounting(tmp_path: Path) -> None:

@@ -218,6 +218,9 @@ class DiagnosticsEstimator:
             self._nominal_ns = NS_PER_S / settings.imu_rate_hz
         elif self._n_intervals >= 16:
             ring = self._interval_ring[: self._n_intervals]
+            # The median interval, not core.rate's samples-per-second: the holes this period is
+            # used to count must not lower it (an interval across a hole of three samples is 4
+            # periods, which the rate estimator keeps and averages in).
             self._nominal_ns = float(np.median(ring[ring > 0])) if np.any(ring > 0) else 0.0
         self._n_intervals = 0
         if self._nominal_ns:  # else the run goes on whole until the interval is known

@@ -13,6 +13,7 @@ removes what it wrote and ends its report process. The verbs that run rclpy (``n
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import os
 import signal
@@ -136,6 +137,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         _EARLY_SIGNALS.clear()
         signal.signal(signal.SIGTERM, previous_term)
         signal.signal(signal.SIGINT, previous_int)
+        if argv is None:  # the command line of this process: it ends next
+            _spare_final_collection()
+
+
+def _spare_final_collection() -> None:
+    """Let the interpreter's exit skip its garbage collection of everything the command created.
+
+    At exit Python walks every object it tracks; numba's type system alone leaves ~100 k of them:
+    0.3-1.8 s after an offline replay on a busy machine, 0.05 s frozen (``gc.freeze``, Python's
+    ``gc`` docs). The outputs are written and closed by now, and the memory goes back to the OS
+    in either case.
+    """
+    gc.freeze()
 
 
 def _arm(verb: str, args: argparse.Namespace) -> None:

@@ -41,10 +41,9 @@ from warnings import catch_warnings, simplefilter
 
 import numpy as np
 
-from ..analysis.identify import body_spectra
 from ..analysis.iso2631 import FULL_BAND_FS_HZ, ISO_BAND_HZ, MIN_FS_HZ, band_limit_hz
 from ..analysis.monitoring import EXPOSURES, Exposure, prediction_spectra
-from ..analysis.spectra import Spectrum, adapt_welch
+from ..analysis.spectra import Spectrum, WelchConfig, adapt_welch
 from ..core.conditioning import ACCEPTED, ConditioningConfig
 from ..core.errors import BagError, InputDataError, NptsRollError, OutputError, ParameterError
 from ..core.gravity import check_record
@@ -329,7 +328,7 @@ def _offline(
             simplefilter("ignore", RuntimeWarning)
             quiet.enter_context(np.errstate(all="ignore"))
         spectra = prediction_spectra(pred, config)
-        measured = body_spectra(bodies.get(NPTS_TOPIC), bodies.get(PATIENT_TOPIC), config) if bodies else {}
+        measured = _body_spectra(bodies, config) if bodies else {}
         exposure, band_limit = _exposure(pred, fs_hz, sensor_fs_hz, settings.exposure_duration_s)
     null_unmeasured({"iso2631": exposure}, channels)  # before the report sees them
     shown = {k: v for k, v in spectra.items() if channels.measures(k)}  # report and psd.csv
@@ -503,6 +502,13 @@ def open_floor_input(path: str | Path, *, topic: str | None = None, csv: CsvOpti
             raise BagError(f"bag {path}: custom_data {UNMEASURED_KEY} is not a JSON object; rewrite it with make-bag") from None
         axes = axes & SensorAxes.from_names(missing, f"the bag's {UNMEASURED_KEY} lists {missing}")
     return FloorInput(name, floor, bodies, axes)
+
+
+def _body_spectra(bodies: dict[str, ImuBatch], config: WelchConfig) -> dict[str, Spectrum]:
+    """Measured PSDs of the body IMUs; identification's module is imported only for a bag that has them."""
+    from ..analysis.identify import body_spectra
+
+    return body_spectra(bodies.get(NPTS_TOPIC), bodies.get(PATIENT_TOPIC), config)
 
 
 def _not_measured_note(channels: MeasuredChannels) -> str:

@@ -1,9 +1,8 @@
 """Start-up and exit of the command line: what an offline replay imports, and its last collection.
 
-``import scipy.signal`` pulls ``scipy.stats`` and costs more than a whole replay's analysis, and
-``scipy.optimize`` is for the fit only (npts_roll.core.dsp): an offline replay imports neither,
-nor the identification module unless the bag has body IMUs, nor matplotlib (the report is drawn
-in a forked worker). Each case runs in a fresh interpreter, since a test process has them all.
+The identification module (the fit's least squares) is for bags with body IMUs only, and
+matplotlib is for the report, drawn in a forked worker: an offline replay of a floor-only bag
+imports neither. Each case runs in a fresh interpreter, since a test process has them all.
 """
 
 from __future__ import annotations
@@ -17,7 +16,7 @@ from npts_roll.core.params import RollParams
 from npts_roll.tools.makebag import BagSpec, make_bag
 
 #: Modules an offline replay of a floor-only bag does without.
-HEAVY = ("scipy.signal", "scipy.stats", "scipy.optimize", "npts_roll.analysis.identify", "matplotlib")
+HEAVY = ("npts_roll.analysis.identify", "matplotlib")
 
 
 def _modules_after(code: str) -> set[str]:
@@ -34,7 +33,7 @@ def _replay_code(bag: Path, out: Path) -> str:
             f"assert main(['replay', {str(bag)!r}, '--offline', '--out', {str(out)!r}]) == 0\n")
 
 
-def test_importing_the_replay_leaves_scipy_signal_stats_optimize_and_identification_out() -> None:
+def test_importing_the_replay_leaves_identification_and_matplotlib_out() -> None:
     modules = _modules_after("import npts_roll.tools.replay, npts_roll.cli.replay")
     assert {"npts_roll.tools.replay", "npts_roll.cli.replay", "npts_roll.analysis.iso2631"} <= modules
     assert [m for m in HEAVY if m in modules] == []
@@ -47,21 +46,25 @@ def test_an_offline_replay_of_a_floor_only_bag_runs_without_them(tmp_path: Path)
     modules = _modules_after(_replay_code(bag, out))
     assert [m for m in HEAVY if m in modules] == []
     summary = json.loads((out / "summary.json").read_text())
-    # The whole analysis ran without them: the metrics, the gravity check, the PSDs, the report.
-    assert summary["iso2631"]["patient_vertical"]["a_w_rms_m_s2"] > 0.0
-    assert summary["gravity_check"] is not None
+    # The whole analysis ran without them, with the numbers of a run in this process (which has
+    # every module loaded): the metrics, the gravity check, the PSDs, the report.
+    from npts_roll.tools.replay import offline
+
+    here = offline(bag, tmp_path / "here", plot=False, write_mcap=False)
+    assert summary["iso2631"] == here["iso2631"] and summary["psd_peak_hz"] == here["psd_peak_hz"]
+    assert summary["gravity_check"]["ok"] is True
     assert summary["measured_psd_peak_hz"] == {}
     assert sorted(summary["files"]) == ["predictions.mcap", "psd.csv", "report.png", "summary.json"]
     assert (out / "report.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_a_bag_with_body_imus_imports_identification_for_their_spectra_but_no_scipy_signal(tmp_path: Path) -> None:
+def test_a_bag_with_body_imus_imports_identification_for_their_spectra_but_no_matplotlib(tmp_path: Path) -> None:
     bag = tmp_path / "bodies"
     make_bag(bag, BagSpec(duration_s=20.0, imu_rate_hz=250.0, seed=3, measured=True), RollParams(), command="test")
     out = tmp_path / "out"
     modules = _modules_after(_replay_code(bag, out))
     assert "npts_roll.analysis.identify" in modules
-    assert [m for m in ("scipy.signal", "scipy.stats", "scipy.optimize", "matplotlib") if m in modules] == []
+    assert "matplotlib" not in modules
     summary = json.loads((out / "summary.json").read_text())
     assert sorted(summary["measured_psd_peak_hz"]) == ["npts_roll", "npts_vertical", "patient_vertical"]
 

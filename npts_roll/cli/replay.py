@@ -37,24 +37,22 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
                         help="live: everything after it goes to rclpy (-r /imu:=/floor/imu remaps a topic)")
 
 
+def _given(args: argparse.Namespace, dests: tuple[str, ...]) -> list[str]:
+    """The options among ``dests`` that the command line gave (None or False: not given)."""
+    return ["--" + d.replace("_", "-") for d in dests if getattr(args, d) not in (None, False)]
+
+
 def run_replay(args: argparse.Namespace) -> int:
     overrides = settings_overrides(args)
     if not args.offline:
-        given = [opt for opt, value in (("--params", args.params), ("--dt", args.dt),
-                                        ("--sensor-frame", args.sensor_frame),
-                                        ("--mount-rpy-deg", args.mount_rpy_deg)) if value is not None]
+        given = _given(args, ("params", "dt", "sensor_frame", "mount_rpy_deg"))
         if given:
             raise ParameterError(f"{given[0]} applies with --offline; live, the running roll_node takes its "
                                  "settings from its own --params-file")
         # Options that only the offline run reads: silently playing without them would be a run
         # other than the one asked for.
-        offline_only = [opt for opt, value in (("--out", args.out), ("--resample", args.resample),
-                                               ("--no-predictions", args.no_predictions or None),
-                                               ("--no-plot", args.no_plot or None),
-                                               ("--sample-rate", args.sample_rate),
-                                               ("--accel-unit", None if args.accel_unit == "m/s^2" else args.accel_unit),
-                                               ("--gyro-unit", None if args.gyro_unit == "rad/s" else args.gyro_unit))
-                        if value is not None]
+        offline_only = _given(args, ("out", "resample", "no_predictions", "no_plot", "sample_rate", "accel_unit",
+                                     "gyro_unit"))
         if offline_only:
             raise ParameterError(f"{offline_only[0]} applies with --offline only; add --offline, or leave it out "
                                  "to play the bag live")

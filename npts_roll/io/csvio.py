@@ -237,12 +237,15 @@ class CsvOptions:
 def add_csv_arguments(parser: argparse.ArgumentParser) -> None:
     """The CSV reading options, shared by ``replay`` and ``make-bag --from-csv``."""
     group = parser.add_argument_group("CSV recordings (columns t, ax, ay, az, gx, gy, gz or acc_x, gyro_x, ...)")
-    group.add_argument("--accel-unit", choices=list(ACCEL_UNITS), default="m/s^2",
+    # No argparse defaults: None means "not given" (the live player refuses what it cannot use),
+    # and CsvOptions holds the one default of each.
+    group.add_argument("--accel-unit", choices=list(ACCEL_UNITS),
                        help="accelerometer columns in m/s^2 (default) or g (9.80665 m/s^2)")
-    group.add_argument("--gyro-unit", choices=list(GYRO_UNITS), default="rad/s", help="gyro columns in rad/s (default) or deg/s")
+    group.add_argument("--gyro-unit", choices=list(GYRO_UNITS), help="gyro columns in rad/s (default) or deg/s")
     group.add_argument("--sample-rate", type=float, default=None, metavar="HZ",
                        help="sample rate of a CSV without a time column")
 
 
 def csv_options(args: argparse.Namespace) -> CsvOptions:
-    return CsvOptions(accel_unit=args.accel_unit, gyro_unit=args.gyro_unit, sample_rate_hz=args.sample_rate)
+    given = {"accel_unit": args.accel_unit, "gyro_unit": args.gyro_unit, "sample_rate_hz": args.sample_rate}
+    return CsvOptions(**{k: v for k, v in given.items() if v is not None})

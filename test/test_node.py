@@ -811,15 +811,19 @@ def test_a_sideways_imu_is_a_diagnostics_warning_naming_the_fix(harness: Harness
 
 @pytest.mark.parametrize("reliability", ["best_effort", "reliable"])
 def test_counts_under_a_flood_add_up_to_what_was_sent(harness: Harness, reliability: str) -> None:
-    """A flood far beyond what the node can take (20 000 messages, stamped 20 us apart, sent as
-    fast as rclpy publishes), between a slow lead-in and a slow tail that arrive whole. Every
+    """A flood far beyond what the node can take (20 000 messages, stamped 20 us apart at a
+    declared 50 kHz, sent as fast as rclpy publishes), between a slow lead-in and a slow tail
+    that arrive whole. Every
     message sent is either received or in exactly one loss counter: the middleware's own
     report, or the stamps' estimate of the rest; the estimates are labelled as such."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Imu
 
     ns = f"/t_flood_{reliability}"
-    proc = NodeProcess(node_command(ns, f"imu_qos_reliability:={reliability}"))
+    # The sensor's rate, as a user facing overload gives it: a period that loses most of a flood
+    # receives intervals that are multiples of 20 us, and their median would over-state the
+    # nominal interval (docs/topics.md, "what each counter can see").
+    proc = NodeProcess(node_command(ns, f"imu_qos_reliability:={reliability}", "imu_rate_hz:=50000.0"))
     sub, seen = _diag_client(harness, ns)
     policy = ReliabilityPolicy.RELIABLE if reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
     pub = harness.node.create_publisher(Imu, f"{ns}/{topics.IMU}", QoSProfile(depth=1000, reliability=policy))

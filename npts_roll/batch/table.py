@@ -1,0 +1,95 @@
+"""``campaign.csv``: one row per recording, in the inputs' order, every number with its unit in its name.
+
+Numbers are written as Python's ``repr`` of the float (the shortest text that reads back to the
+same double), so a value read from the table equals the one in the recording's ``summary.json``
+exactly. An empty cell is "none": not measured, not evaluated (below 20 Hz), or a failed row.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from ..analysis.monitoring import SPECTRA
+from ..core.errors import InputDataError
+from .task import PSD_KEYS, unit_name
+
+#: Columns before the labels, and after them the run's status.
+HEAD = ("name", "path")
+STATUS = ("status", "error")
+RESULTS = (
+    "topic", "duration_s", "rate_hz", "messages_read", "answered", "rejected", "decode_rejected", "resets",
+    "band_limit_hz", "floor_vertical_rms_m_s2", "patient_vertical_rms_m_s2",
+    "patient_vertical_a_w_rms_m_s2", "patient_vertical_vdv_m_s175", "patient_vertical_mtvv_exp_m_s2",
+    "patient_vertical_crest_factor", "patient_vertical_health_zone",
+    "patient_vertical_hgcz_lower_m_s2", "patient_vertical_hgcz_upper_m_s2",
+    "patient_lateral_a_w_rms_m_s2", "patient_lateral_health_zone",
+)
+#: The spectra a bag's measured IMUs give (no measured floor: the floor is the input).
+MEASURED_KEYS = PSD_KEYS[:3]
+
+
+def psd_columns() -> list[str]:
+    cols = []
+    for prefix, keys in (("", PSD_KEYS), ("measured_", MEASURED_KEYS)):
+        for key in keys:
+            cols += [f"{prefix}psd_{key}_peak_hz", f"{prefix}psd_{key}_peak_{unit_name(SPECTRA[key][1])}"]
+    return cols
+
+
+def fit_columns(free: Iterable[str]) -> list[str]:
+    return ["fit_status", "fit_problems", *(f"fit_{n}" for n in free), "fit_residual", "fit_residual_before",
+            "fit_mode1_hz", "fit_mode2_hz", "fit_mode3_hz"]
+
+
+def columns(labels: Sequence[str], *, fit_free: Sequence[str] | None = None) -> list[str]:
+    """Every column of the table, labels after the path."""
+    fit = fit_columns(fit_free) if fit_free is not None else []
+    return [*HEAD, *labels, *STATUS, *RESULTS, *psd_columns(), *fit, "warnings", "wall_s"]
+
+
+def own_columns(*, fit_free: Sequence[str] | None = None) -> set[str]:
+    return set(columns([], fit_free=fit_free))
+
+
+def label_names(rows: Iterable[Mapping[str, Any]]) -> list[str]:
+    """Label columns in the order they first appear."""
+    out: dict[str, None] = {}
+    for row in rows:
+        for k in row.get("labels", {}):
+            out.setdefault(k)
+    return list(out)
+
+
+def check_labels(labels: Iterable[str], *, fit_free: Sequence[str] | None = None) -> None:
+    taken = sorted(set(labels) & own_columns(fit_free=fit_free))
+    if taken:
+        raise InputDataError(f"manifest column {taken[0]} is a column of campaign.csv itself; rename the label")
+
+
+def _cell(value: Any) -> Any:
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)
+    return value
+
+
+def write_campaign_csv(path: Path, rows: Sequence[Mapping[str, Any]], *, fit_free: Sequence[str] | None = None) -> Path:
+    """Write the table atomically (a temporary name, then rename(2))."""
+    labels = label_names(rows)
+    names = columns(labels, fit_free=fit_free)
+    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
+    with tmp.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=names, restval="", extrasaction="ignore")
+        writer.writeheader()
+        for row in rows:
+            flat = {**{k: _cell(v) for k, v in row.items() if k != "labels"}, **row.get("labels", {})}
+            writer.writerow(flat)
+    os.replace(tmp, path)
+    return path

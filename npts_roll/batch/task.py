@@ -1,0 +1,264 @@
+"""One recording of a campaign: the pure function a Dask worker runs, and the row it returns.
+
+:func:`run_recording` is a function of its arguments only (a :class:`Recording`, the campaign's
+:class:`Job` and the output directory): it runs the very offline replay that ``npts-roll replay
+--offline`` runs (:func:`npts_roll.tools.replay.offline`) into ``OUT/<name>/``, so those files
+and the row's numbers are the single replay's exactly, then (``--fit``) the fit of ``npts-roll
+fit`` where the recording holds measured NPTS or patient IMUs. It returns a small JSON-ready
+dict, the recording's row of ``campaign.csv``; an error a user can cause (a corrupt bag, a
+malformed CSV, a parameter the model refuses) becomes a row with ``status: error`` and the
+error's one line, so the rest of the campaign completes.
+
+Once a recording's outputs are committed, ``OUT/<name>/batch.json`` records its
+:attr:`Recording.fingerprint` and its row: a rerun into the same directory takes the row from
+there instead of running again (:func:`reusable_row`). It is written last, atomically, so a
+directory with a ``batch.json`` holds a complete run.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import json
+import os
+import shutil
+import time
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import __version__
+from ..analysis.identify import DEFAULT_FREE, FitConfig
+from ..analysis.monitoring import SPECTRA
+from ..core.errors import NptsRollError
+from ..io.csvio import CsvOptions
+from ..tools.fit import fit_bag
+from ..tools.replay import NPTS_TOPIC, PATIENT_TOPIC, offline
+from ..tools.settings import Settings
+
+#: The file of a recording's directory that marks it complete and holds its row.
+BATCH_JSON = "batch.json"
+#: What the offline replay and this task write into a recording's directory; a directory holding
+#: anything else is not ours to clear.
+OWN_FILES = frozenset({"predictions.mcap", "psd.csv", "report.png", "summary.json", BATCH_JSON})
+#: Spectra of summary.json's psd_peak_hz, in the order of the table.
+PSD_KEYS = ("npts_vertical", "npts_roll", "patient_vertical", "floor_vertical")
+#: psd.csv's units -> a column-name suffix.
+_UNIT_NAMES = {"(m/s^2)^2/Hz": "m2_s4_per_hz", "(rad/s^2)^2/Hz": "rad2_s4_per_hz"}
+OK, ERROR = "ok", "error"
+
+
+@dataclass(frozen=True)
+class Job:
+    """What every recording of the campaign gets done, beside its own settings."""
+
+    write_mcap: bool = True
+    plot: bool = True
+    resample_hz: float | None = None
+    csv: CsvOptions = field(default_factory=CsvOptions)
+    fit: bool = False
+    fit_band_hz: tuple[float, float] = (1.0, 30.0)
+    fit_free: tuple[str, ...] = DEFAULT_FREE
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "csv": asdict(self.csv)}
+
+
+@dataclass(frozen=True)
+class Recording:
+    """One recording of the campaign, with everything its run depends on."""
+
+    name: str
+    """Its directory under the campaign's output directory."""
+    path: str
+    labels: Mapping[str, str]
+    values: Mapping[str, Any]
+    """Every parameter of its run by the node's names (campaign settings, then its own overrides)."""
+    topic: str | None = None
+    fingerprint: str = ""
+    """Input (path, size, mtime of every file), settings, options and version: see :func:`fingerprint`."""
+
+
+def input_stat(path: str | Path) -> list[tuple[str, int, int]]:
+    """(relative name, size, mtime_ns) of the recording's files: the file, or every file of a rosbag2 directory."""
+    p = Path(path)
+    if not p.is_dir():
+        st = p.stat()
+        return [(p.name, st.st_size, st.st_mtime_ns)]
+    out = []
+    for f in sorted(p.rglob("*")):
+        if f.is_file():
+            st = f.stat()
+            out.append((str(f.relative_to(p)), st.st_size, st.st_mtime_ns))
+    return out
+
+
+def fingerprint(path: str | Path, values: Mapping[str, Any], topic: str | None, job: Job) -> str:
+    """A hash of what a recording's outputs depend on: the input as it stands, the settings, the options."""
+    doc = {"path": str(Path(path).resolve()), "files": input_stat(path), "values": dict(sorted(values.items())),
+           "topic": topic, "job": job.as_dict(), "version": __version__}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def run_recording(rec: Recording, job: Job, out_dir: str) -> dict[str, Any]:
+    """Run one recording into ``out_dir/<name>/`` and return its row (never raises for a user error)."""
+    t0 = time.perf_counter()
+    target = Path(out_dir) / rec.name
+    row: dict[str, Any] = {"name": rec.name, "path": rec.path, "labels": dict(rec.labels)}
+    try:
+        clear_recording_dir(target)
+        settings = Settings.from_values(rec.values)
+        # The replay's warnings (band-limited metrics, gravity) are in the row; on the worker's
+        # stderr they would interleave across recordings. One task per worker process at a time.
+        with contextlib.redirect_stderr(io.StringIO()):
+            offline(rec.path, target, topic=rec.topic, settings=settings, write_mcap=job.write_mcap,
+                    plot=job.plot, resample_hz=job.resample_hz, progress=False, csv=job.csv)
+        # The row is read from what the replay wrote, so it holds summary.json's numbers exactly.
+        summary = json.loads((target / "summary.json").read_text())
+        row.update(status=OK, error="")
+        row.update(summary_columns(summary, target / "psd.csv"))
+        if job.fit:
+            row.update(fit_columns(rec, job, settings, summary))
+        row["wall_s"] = time.perf_counter() - t0
+        write_json_atomic(target / BATCH_JSON, {"fingerprint": rec.fingerprint, "row": row})
+    except NptsRollError as exc:
+        row.update(status=ERROR, error=one_line(str(exc)), wall_s=time.perf_counter() - t0)
+    except Exception as exc:  # a bug should not cost the other recordings of the campaign their rows
+        row.update(status=ERROR, error=one_line(f"unexpected {type(exc).__name__}: {exc} (a bug in npts_roll; "
+                                                "please report it)"), wall_s=time.perf_counter() - t0)
+    return row
+
+
+def clear_recording_dir(target: Path) -> None:
+    """Empty a recording's directory left by an earlier run (incomplete, or of other inputs).
+
+    Only what a run writes is removed; a directory holding anything else is refused
+    (:class:`~npts_roll.core.errors.OutputError` from the replay's own check).
+    """
+    if not target.is_dir():
+        return
+    entries = list(target.iterdir())
+    if any(e.name not in OWN_FILES and not e.name.startswith(".partial-") for e in entries):
+        return  # offline() refuses it with its one line ("not empty")
+    for entry in entries:
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry, ignore_errors=True)
+        else:
+            with contextlib.suppress(FileNotFoundError):
+                entry.unlink()
+
+
+def write_json_atomic(path: Path, doc: object) -> None:
+    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
+    tmp.write_text(json.dumps(doc, indent=2, default=float))
+    os.replace(tmp, path)  # rename(2): a reader sees no file or the complete one
+
+
+def reusable_row(rec: Recording, out_dir: str | Path) -> dict[str, Any] | None:
+    """The stored row of a complete earlier run of the same inputs, else None (run it again)."""
+    target = Path(out_dir) / rec.name
+    try:
+        doc = json.loads((target / BATCH_JSON).read_text())
+        summary = json.loads((target / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(doc, dict) or doc.get("fingerprint") != rec.fingerprint or not isinstance(doc.get("row"), dict):
+        return None
+    if not all((target / str(f)).exists() for f in summary.get("files", ())):  # predictions.mcap is a bag directory
+        return None
+    row: dict[str, Any] = doc["row"]
+    # Labels are the manifest's, not part of the run: today's win.
+    return {**row, "path": rec.path, "labels": dict(rec.labels)}
+
+
+def unit_name(units: str) -> str:
+    return _UNIT_NAMES.get(units) or "".join(c if c.isalnum() else "_" for c in units).strip("_").lower()
+
+
+def psd_peaks(psd_csv: Path, peaks_hz: Mapping[str, Any], *, prefix: str = "") -> dict[str, Any]:
+    """Frequency and value of each spectrum's peak: the frequency summary.json gives, the value psd.csv holds there.
+
+    A spectrum left out of psd.csv (its input channel not measured) has neither.
+    """
+    header = psd_csv.read_text().split("\n", 1)[0].split(",")
+    data = np.loadtxt(psd_csv, delimiter=",", skiprows=1, ndmin=2)
+    out: dict[str, Any] = {}
+    for key in PSD_KEYS:
+        if key not in peaks_hz:
+            continue
+        units = SPECTRA[key][1]
+        name = f"{prefix}{key}_{units}"
+        f_hz = peaks_hz[key]
+        value = None
+        if f_hz is not None and name in header:
+            value = float(data[int(np.argmin(np.abs(data[:, 0] - float(f_hz)))), header.index(name)])
+        out[f"{prefix}psd_{key}_peak_hz"] = f_hz
+        out[f"{prefix}psd_{key}_peak_{unit_name(units)}"] = value
+    return out
+
+
+def _total(counts: Any) -> int | None:
+    return int(sum(counts.values())) if isinstance(counts, Mapping) else None
+
+
+def summary_columns(summary: Mapping[str, Any], psd_csv: Path) -> dict[str, Any]:
+    """The table's columns of one offline replay, every number as summary.json (or psd.csv) has it."""
+    iso = summary.get("iso2631") or {}
+    vert = iso.get("patient_vertical") or {}
+    lat = iso.get("patient_lateral") or {}
+    cols: dict[str, Any] = {
+        "topic": summary.get("topic"),
+        "duration_s": summary.get("record_duration_s"),
+        "rate_hz": summary.get("fs_hz"),
+        "messages_read": summary.get("messages_read"),
+        "answered": summary.get("answered"),
+        "rejected": _total(summary.get("rejected")),
+        "decode_rejected": _total(summary.get("decode_rejected")),
+        "resets": _total(summary.get("resets")),
+        "band_limit_hz": summary.get("band_limit_hz"),
+        "floor_vertical_rms_m_s2": summary.get("floor_vertical_rms_m_s2"),
+        "patient_vertical_rms_m_s2": summary.get("patient_vertical_rms_m_s2"),
+        "patient_vertical_a_w_rms_m_s2": vert.get("a_w_rms_m_s2"),
+        "patient_vertical_vdv_m_s175": vert.get("vdv_m_s175"),
+        "patient_vertical_mtvv_exp_m_s2": vert.get("mtvv_exp_m_s2"),
+        "patient_vertical_crest_factor": vert.get("crest_factor"),
+        "patient_vertical_health_zone": vert.get("health_zone"),
+        "patient_vertical_hgcz_lower_m_s2": vert.get("hgcz_lower_m_s2"),
+        "patient_vertical_hgcz_upper_m_s2": vert.get("hgcz_upper_m_s2"),
+        "patient_lateral_a_w_rms_m_s2": lat.get("a_w_rms_m_s2"),
+        "patient_lateral_health_zone": lat.get("health_zone"),
+    }
+    cols.update(psd_peaks(psd_csv, summary.get("psd_peak_hz") or {}))
+    measured = summary.get("measured_psd_peak_hz") or {}
+    cols.update(psd_peaks(psd_csv, measured, prefix="measured_"))
+    cols["warnings"] = "; ".join(one_line(w) for w in summary.get("warnings") or ())
+    return cols
+
+
+def fit_columns(rec: Recording, job: Job, settings: Settings, summary: Mapping[str, Any]) -> dict[str, Any]:
+    """``npts-roll fit``'s result where the recording holds measured IMUs; ``not measured`` otherwise."""
+    if not summary.get("measured_psd_peak_hz"):
+        return {"fit_status": "not measured"}
+    try:
+        result = fit_bag(rec.path, floor_topic=rec.topic, npts_topic=NPTS_TOPIC, patient_topic=PATIENT_TOPIC,
+                         initial=settings.params, config=FitConfig(band_hz=job.fit_band_hz, free=job.fit_free),
+                         conditioning=settings.conditioning)
+    except NptsRollError as exc:  # refused (no coherence with the floor, ...): said, not a failed recording
+        return {"fit_status": "refused", "fit_problems": one_line(str(exc))}
+    cols: dict[str, Any] = {"fit_status": "ok" if result.identifiable else "not identifiable",
+                            "fit_problems": "; ".join(one_line(p) for p in result.problems)}
+    for name in job.fit_free:
+        cols[f"fit_{name}"] = float(getattr(result.fitted, name))
+    cols["fit_residual"] = float(result.residual)
+    cols["fit_residual_before"] = float(result.residual_before)
+    for i, f_hz in enumerate(result.modes_after_hz, start=1):
+        cols[f"fit_mode{i}_hz"] = float(f_hz)
+    return cols

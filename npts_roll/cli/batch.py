@@ -1,0 +1,126 @@
+"""``npts-roll batch INPUT... --out DIR``: a campaign of recordings on Dask (:mod:`npts_roll.batch`).
+
+Exit status 0 when every recording succeeded, 1 when some failed (their rows are in
+``campaign.csv`` with ``status: error`` and the error's line), 2 for a usage error (a missing
+input, a bad manifest or parameter, an output directory that cannot be written), 130/143 when
+interrupted (the cluster is shut down; finished recordings are kept and a rerun reuses them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from ..analysis.identify import ALIASES, DEFAULT_FREE
+from ..core.errors import FitError, OutputError, ParameterError
+from ..io.csvio import add_csv_arguments, csv_options, is_csv
+from ..tools.settings import add_settings_shortcuts, flat_values, settings_from, settings_overrides
+
+
+def add_batch_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("inputs", nargs="+", metavar="INPUT",
+                        help="recordings: bags (rosbag2 directories, .mcap, .db3, ROS 1 .bag), CSV recordings, "
+                        "directories (searched recursively), or a manifest CSV with a 'path' column")
+    parser.add_argument("--out", required=True, metavar="DIR",
+                        help="output directory: DIR/<recording>/ as replay --offline writes it, DIR/campaign.csv, "
+                        "DIR/campaign.png; rerunning into it reuses the recordings already done")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int, metavar="N",
+                       help=f"run on a local cluster of N worker processes (default one per core: {os.cpu_count()})")
+    where.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                       help="run on an existing Dask cluster; its workers must see the recordings and DIR at the "
+                       "same paths")
+    parser.add_argument("--memory-limit", metavar="SIZE",
+                        help="local cluster: memory limit of each worker ('2GiB'; Dask's default 'auto' shares the "
+                        "machine's memory); a worker past 95 %% of it is restarted and its recording retried once")
+    parser.add_argument("--topic", help="floor IMU topic of the bags (a manifest's 'topic' column overrides it)")
+    parser.add_argument("--params", metavar="FILE",
+                        help="the node's parameters file for every recording (a manifest row's 'params' file and "
+                        "parameter columns override it)")
+    add_settings_shortcuts(parser)
+    parser.add_argument("--dt", type=float, default=None, metavar="S", help="largest integrator step, overrides dt_s")
+    parser.add_argument("--no-predictions", action="store_true", help="skip writing predictions.mcap")
+    parser.add_argument("--no-plot", action="store_true", help="skip each recording's report.png")
+    parser.add_argument("--resample", type=float, metavar="HZ", help="resample each floor IMU onto a uniform HZ grid")
+    add_csv_arguments(parser)
+    parser.add_argument("--fit", action="store_true",
+                        help="also fit stiffness and damping where a bag holds measured /npts/imu or /patient/imu")
+    parser.add_argument("--fit-free", default=",".join(k for k, v in ALIASES.items() if v in DEFAULT_FREE),
+                        help="with --fit: parameters to fit, among K,C,k,c,Ix,d,r,h (default K,C,k,c)")
+    parser.add_argument("--fit-band", nargs=2, type=float, default=(1.0, 30.0), metavar=("LO", "HI"),
+                        help="with --fit: band of the spectral match [Hz] (default 1 30)")
+    parser.add_argument("--no-resume", action="store_true", help="run every recording again, even those already done")
+
+
+def _output_dir(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"output directory {out} is a file; choose a directory path")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"cannot create output directory {out}: {exc.strerror or exc}") from None
+    if not os.access(out, os.W_OK):
+        raise OutputError(f"output directory {out} is not writable")
+
+
+def run_batch(args: argparse.Namespace) -> int:
+    from ..batch.inputs import collect, resolve_values, unique_names
+    from ..batch.task import Job, Recording, fingerprint
+
+    if args.workers is not None and args.workers < 1:
+        raise ParameterError(f"--workers must be at least 1, got {args.workers}")
+    if args.memory_limit is not None and args.scheduler is not None:
+        raise ParameterError("--memory-limit applies to the local cluster; an existing cluster's workers have "
+                             "their own (dask worker --memory-limit)")
+    free = [n.strip() for n in args.fit_free.split(",") if n.strip()]
+    unknown = [n for n in free if n not in ALIASES]
+    if unknown:
+        raise FitError(f"--fit-free: unknown parameter(s) {', '.join(unknown)}; choose among {', '.join(ALIASES)}")
+    job = Job(write_mcap=not args.no_predictions, plot=not args.no_plot, resample_hz=args.resample,
+              csv=csv_options(args), fit=args.fit, fit_band_hz=(args.fit_band[0], args.fit_band[1]),
+              fit_free=tuple(ALIASES[n] for n in free))
+    out = Path(args.out)
+    base_values = flat_values(settings_from(args.params, settings_overrides(args)))
+    entries = collect(args.inputs, skip=out)
+    values = [resolve_values(e, base_values) for e in entries]
+    names = unique_names(entries, values)
+    recordings = []
+    for entry, name, vals in zip(entries, names, values, strict=True):
+        # The campaign's --topic names the bags' topic; a CSV recording has none.
+        topic = entry.topic or (None if is_csv(entry.path) else args.topic)
+        recordings.append(Recording(name, str(entry.path), entry.labels, vals, topic,
+                                    fingerprint(entry.path, vals, topic, job)))
+    from ..batch.table import check_labels, label_names, write_campaign_csv
+
+    fit_free = job.fit_free if job.fit else None
+    check_labels(label_names({"labels": r.labels} for r in recordings), fit_free=fit_free)
+    _output_dir(out)
+    from ..batch.campaign import dask_client, run_campaign
+
+    where = f"the Dask scheduler at {args.scheduler}" if args.scheduler else \
+        f"a local cluster of {args.workers or os.cpu_count() or 1} worker processes"
+    print(f"npts-roll batch: {len(recordings)} recordings on {where}", file=sys.stderr, flush=True)
+    try:
+        rows, reused = run_campaign(
+            recordings, job, out,
+            lambda: dask_client(workers=args.workers, scheduler=args.scheduler, memory_limit=args.memory_limit),
+            resume=not args.no_resume)
+    except KeyboardInterrupt as exc:
+        exc.add_note(f"the cluster is shut down; recordings finished are kept in {out} and a rerun reuses them")
+        raise
+    csv_path = write_campaign_csv(out / "campaign.csv", rows, fit_free=fit_free)
+    png_path = out / "campaign.png"
+    from ..batch.plot import plot_campaign
+
+    labels = label_names(rows)
+    label = next((k for k in labels if any(r.get("labels", {}).get(k) for r in rows)), None)
+    tmp = out / f".campaign.partial-{os.getpid()}.png"
+    plot_campaign(tmp, rows, out, label=label)
+    os.replace(tmp, png_path)
+    failed = [r for r in rows if r.get("status") != "ok"]
+    print(json.dumps({"recordings": len(rows), "ok": len(rows) - len(failed), "failed": len(failed),
+                      "reused": reused, "campaign_csv": str(csv_path), "campaign_png": str(png_path)}))
+    return 1 if failed else 0

@@ -20,10 +20,13 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
+from types import FrameType
 from typing import Any, TextIO
 
 from ..core.errors import InputDataError
@@ -33,6 +36,32 @@ from .task import ERROR, Job, Recording, one_line, reusable_row, run_recording
 ALLOWED_FAILURES = 1
 #: Off a terminal, the progress line is printed at most this often [s] (and at the end).
 PROGRESS_EVERY_S = 5.0
+
+
+@contextlib.contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """SIGINT and SIGTERM wait until the block is done, then are handled as usual.
+
+    Starting a cluster is a few seconds of threads and processes coming up; an interrupt in the
+    middle would leave a half-made cluster that nobody closes (and distributed's exit hook prints a
+    traceback over it). Deferred, it comes right after, where the ``finally`` closes the cluster.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+
+    def remember(signum: int, frame: FrameType | None) -> None:
+        pending.append(signum)
+
+    previous = {s: signal.signal(s, remember) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        if pending:
+            os.kill(os.getpid(), pending[0])  # delivered again, now to the handler in effect
 
 
 @contextlib.contextmanager
@@ -48,7 +77,8 @@ def dask_client(*, workers: int | None = None, scheduler: str | None = None,
 
     if scheduler is not None:
         try:
-            client = Client(scheduler, timeout="30s")
+            with _signals_deferred():
+                client = Client(scheduler, timeout="30s")
         except (OSError, TimeoutError, ValueError) as exc:
             raise InputDataError(f"cannot reach the Dask scheduler at {scheduler}: {one_line(str(exc))}") from None
         try:
@@ -58,10 +88,12 @@ def dask_client(*, workers: int | None = None, scheduler: str | None = None,
         return
     n = workers or os.cpu_count() or 1
     with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES}):
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                               silence_logs=logging.ERROR, memory_limit=memory_limit or "auto")
+        with _signals_deferred():
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                                   silence_logs=logging.CRITICAL, memory_limit=memory_limit or "auto")
         try:
-            client = Client(cluster)
+            with _signals_deferred():
+                client = Client(cluster)
             try:
                 yield client
             finally:
@@ -113,8 +145,8 @@ def _lost_row(rec: Recording, exc: BaseException) -> dict[str, Any]:
     from distributed import KilledWorker
 
     if isinstance(exc, KilledWorker):
-        text = (f"the worker running it died {ALLOWED_FAILURES + 1} times (killed for memory, or crashed); "
-                "reported after one retry")
+        text = ("the worker running it died on every attempt (over the worker's memory limit, or a crash; "
+                "Dask's KilledWorker)")
     else:
         text = f"{type(exc).__name__}: {exc}"
     return {"name": rec.name, "path": rec.path, "labels": dict(rec.labels), "status": ERROR, "error": one_line(text)}

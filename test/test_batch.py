@@ -1,0 +1,291 @@
+"""``npts-roll batch``: campaigns on a real LocalCluster of worker processes, through the real CLI.
+
+Small synthetic bags (make-bag at 200 Hz) keep each run to seconds; one truncated bag stands for
+a corrupt recording. Every number of a row is checked against the ``summary.json`` that a single
+``npts-roll replay --offline`` of the same recording writes, by field names written out here.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pytest
+
+from npts_roll.batch.inputs import collect, unique_names
+from npts_roll.core.params import RollParams
+from npts_roll.tools.makebag import BagSpec, make_bag
+from npts_roll.tools.settings import Settings, flat_values
+
+REPO = Path(__file__).resolve().parents[1]
+BUNDLED = REPO / "bags" / "arterial_small"
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+#: campaign.csv column -> where the single replay's summary.json has the same number.
+FROM_SUMMARY = {
+    "duration_s": ("record_duration_s",),
+    "rate_hz": ("fs_hz",),
+    "messages_read": ("messages_read",),
+    "answered": ("answered",),
+    "band_limit_hz": ("band_limit_hz",),
+    "floor_vertical_rms_m_s2": ("floor_vertical_rms_m_s2",),
+    "patient_vertical_a_w_rms_m_s2": ("iso2631", "patient_vertical", "a_w_rms_m_s2"),
+    "patient_vertical_vdv_m_s175": ("iso2631", "patient_vertical", "vdv_m_s175"),
+    "patient_vertical_mtvv_exp_m_s2": ("iso2631", "patient_vertical", "mtvv_exp_m_s2"),
+    "patient_vertical_crest_factor": ("iso2631", "patient_vertical", "crest_factor"),
+    "patient_lateral_a_w_rms_m_s2": ("iso2631", "patient_lateral", "a_w_rms_m_s2"),
+    "psd_patient_vertical_peak_hz": ("psd_peak_hz", "patient_vertical"),
+    "psd_npts_roll_peak_hz": ("psd_peak_hz", "npts_roll"),
+    "measured_psd_npts_vertical_peak_hz": ("measured_psd_peak_hz", "npts_vertical"),
+}
+
+
+def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.run([sys.executable, "-m", "npts_roll.cli.main", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+def small_bag(path: Path, seed: int, *, duration_s: float = 10.0, rate_hz: float = 200.0, measured: bool = True) -> Path:
+    make_bag(path, BagSpec(duration_s=duration_s, imu_rate_hz=rate_hz, seed=seed, measured=measured), RollParams(),
+             command="test")
+    return path
+
+
+def logger_csv(path: Path) -> Path:
+    """A data logger's export: 10 s at 200 Hz, heave and sway sines with seeded noise, gravity on +z."""
+    rng = np.random.default_rng(7)
+    t = np.arange(2000) / 200.0
+    az = 9.81 + 0.8 * np.sin(2 * np.pi * 3.0 * t) + 0.05 * rng.standard_normal(t.size)
+    ay = 0.3 * np.sin(2 * np.pi * 1.5 * t)
+    gx = 0.05 * np.sin(2 * np.pi * 2.0 * t)
+    data = np.column_stack([t, np.zeros_like(t), ay, az, gx, np.zeros_like(t), np.zeros_like(t)])
+    np.savetxt(path, data, delimiter=",", header="t,ax,ay,az,gx,gy,gz", comments="", fmt="%.9g")
+    return path
+
+
+def read_rows(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def dig(doc: dict[str, object], keys: tuple[str, ...]) -> object:
+    value: object = doc
+    for k in keys:
+        value = value[k]  # type: ignore[index]
+    return value
+
+
+@pytest.fixture(scope="module")
+def recordings(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("recordings")
+    small_bag(root / "small1", 1)
+    small_bag(root / "small2", 2)
+    shutil.copytree(BUNDLED, root / "arterial")
+    data = (BUNDLED / "arterial_small_0.mcap").read_bytes()
+    (root / "bad.mcap").write_bytes(data[: len(data) // 3])  # cut short, as a recorder that lost power
+    logger_csv(root / "logger.csv")
+    return root
+
+
+def test_inputs_search_directories_and_name_recordings_uniquely_and_stably(tmp_path: Path) -> None:
+    root = tmp_path / "campaign"
+    for bag in (root / "north" / "drive", root / "south" / "drive"):
+        bag.mkdir(parents=True)
+        (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+        (bag / "drive_0.mcap").write_bytes(b"")  # inside a rosbag2 directory: not a recording of its own
+    (root / "south" / "drive.mcap").write_bytes(b"")
+    (root / "logger.csv").write_text("t,ax,ay,az\n0,0,0,9.81\n")
+    (root / "manifest.csv").write_text("path,road\nnorth/drive,arterial\n")  # a manifest, not a recording
+    (root / ".trash").mkdir()
+    (root / ".trash" / "old.mcap").write_bytes(b"")
+    (root / "out" / "drive").mkdir(parents=True)
+    (root / "out" / "drive" / "x.mcap").write_bytes(b"")  # the campaign's own output
+    entries = collect([str(root)], skip=root / "out")
+    assert [e.path.relative_to(root).as_posix() for e in entries] == [
+        "logger.csv", "north/drive", "south/drive", "south/drive.mcap"]
+    values = [flat_values(Settings.defaults())] * len(entries)
+    names = unique_names(entries, values)
+    assert names[0] == "logger"
+    # Three recordings called "drive": each gets a hash of its own path, so names are unique ...
+    assert len(set(names)) == 4 and all(n.startswith("drive-") and len(n) == len("drive-") + 8 for n in names[1:])
+    # ... and the same whatever the order of the inputs.
+    again = collect([str(root / "south"), str(root / "north"), str(root / "logger.csv")])
+    by_path = dict(zip([e.path.resolve() for e in again], unique_names(again, values[:3] + values[:1]), strict=True))
+    assert [by_path[e.path.resolve()] for e in entries] == names
+
+
+def test_campaign_on_a_local_cluster_error_row_single_replay_equality_and_resume(recordings: Path, tmp_path: Path) -> None:
+    out = tmp_path / "campaign"
+    args = ["batch", str(recordings), "--out", str(out), "--workers", "2"]
+    run = cli(*args)
+    assert run.returncode == 1, run.stderr  # one recording failed, the others completed
+    assert "Traceback" not in run.stderr
+    assert json.loads(run.stdout) == {"recordings": 5, "ok": 4, "failed": 1, "reused": 0,
+                                      "campaign_csv": str(out / "campaign.csv"), "campaign_png": str(out / "campaign.png")}
+    rows = {r["name"]: r for r in read_rows(out / "campaign.csv")}
+    assert sorted(rows) == ["arterial", "bad", "logger", "small1", "small2"]
+    bad = rows["bad"]
+    assert bad["status"] == "error" and "bad.mcap" in bad["error"] and "\n" not in bad["error"]
+    assert bad["patient_vertical_a_w_rms_m_s2"] == ""
+    assert f"bad: error: {bad['error']}" in run.stderr
+    for name in ("arterial", "logger", "small1", "small2"):
+        assert rows[name]["status"] == "ok" and rows[name]["error"] == ""
+        assert {"predictions.mcap", "psd.csv", "report.png", "summary.json", "batch.json"} <= {
+            p.name for p in (out / name).iterdir()}
+    assert not (out / "bad").exists()  # all or nothing, as the single replay
+    assert rows["logger"]["topic"] == "logger.csv" and rows["logger"]["answered"] == "2000"
+    measured = "measured_psd_npts_vertical_peak_hz"
+    assert rows["arterial"][measured] != "" and rows["logger"][measured] == ""  # a CSV has no body IMUs
+    assert (out / "campaign.png").read_bytes()[:8] == PNG_SIGNATURE
+
+    # A row equals the single offline replay of the same recording, exactly.
+    single = tmp_path / "single"
+    ref = cli("replay", str(recordings / "arterial"), "--offline", "--out", str(single))
+    assert ref.returncode == 0, ref.stderr
+    summary = json.loads((single / "summary.json").read_text())
+    row = rows["arterial"]
+    for column, keys in FROM_SUMMARY.items():
+        assert float(row[column]) == dig(summary, keys), column
+    assert row["patient_vertical_health_zone"] == summary["iso2631"]["patient_vertical"]["health_zone"]
+    assert int(row["rejected"]) == sum(summary["rejected"].values())
+    # The value at the peak is psd.csv's at the peak's frequency.
+    psd = np.loadtxt(single / "psd.csv", delimiter=",", skiprows=1)
+    header = (single / "psd.csv").read_text().splitlines()[0].split(",")
+    at = np.flatnonzero(np.abs(psd[:, 0] - summary["psd_peak_hz"]["patient_vertical"]) < 1e-6)[0]  # psd.csv: 8 digits
+    assert float(row["psd_patient_vertical_peak_m2_s4_per_hz"]) == psd[at, header.index("patient_vertical_(m/s^2)^2/Hz")]
+    # And the recording's directory is the single replay's: same spectra, same summary but for timings.
+    assert (out / "arterial" / "psd.csv").read_bytes() == (single / "psd.csv").read_bytes()
+    batch_summary = json.loads((out / "arterial" / "summary.json").read_text())
+    timing = ("wall_s", "real_time_factor")
+    assert {k: v for k, v in batch_summary.items() if k not in timing} == {k: v for k, v in summary.items() if k not in timing}
+
+    # Resume: the same command again runs only what has no complete output (the corrupt bag).
+    stamps = {n: (out / n / "summary.json").stat().st_mtime_ns for n in ("arterial", "logger", "small1", "small2")}
+    again = cli(*args)
+    assert again.returncode == 1, again.stderr
+    assert json.loads(again.stdout)["reused"] == 4
+    assert {n: (out / n / "summary.json").stat().st_mtime_ns for n in stamps} == stamps
+    def untimed(table: list[dict[str, str]]) -> list[dict[str, str]]:
+        return [{k: v for k, v in r.items() if k != "wall_s"} for r in table]
+
+    assert untimed(read_rows(out / "campaign.csv")) == untimed(list(rows.values()))  # complete, and the same
+
+    # A changed input is run again; the others are not.
+    shutil.rmtree(recordings / "small2")
+    small_bag(recordings / "small2", 3)
+    changed = cli(*args)
+    assert changed.returncode == 1, changed.stderr
+    assert json.loads(changed.stdout)["reused"] == 3
+    new = {r["name"]: r for r in read_rows(out / "campaign.csv")}
+    new_summary = json.loads((out / "small2" / "summary.json").read_text())
+    assert float(new["small2"]["patient_vertical_a_w_rms_m_s2"]) == new_summary["iso2631"]["patient_vertical"]["a_w_rms_m_s2"]
+    assert new["small2"]["patient_vertical_a_w_rms_m_s2"] != rows["small2"]["patient_vertical_a_w_rms_m_s2"]
+    assert (out / "small1" / "summary.json").stat().st_mtime_ns == stamps["small1"]
+
+
+def test_manifest_labels_and_per_row_parameters_and_resume_on_a_changed_parameter(
+    recordings: Path, tmp_path: Path
+) -> None:
+    folder = tmp_path / "manifests"
+    folder.mkdir()
+    (folder / "stiff.yaml").write_text("/**/roll_node:\n  ros__parameters:\n    model.C_ns_per_m: 3000.0\n")
+    rel = os.path.relpath(recordings, folder)
+    manifest = folder / "drives.csv"
+
+    def write(k_soft: str) -> None:
+        manifest.write_text(
+            "path,name,road,speed_kmh,K_n_per_m,params\n"
+            f"{rel}/small1,base,arterial,50,,\n"
+            f"{rel}/small1,soft,arterial,50,{k_soft},\n"
+            f"{rel}/small2,damped,highway,90,,stiff.yaml\n")
+
+    write("200000")
+    out = tmp_path / "campaign"
+    args = ["batch", str(manifest), "--out", str(out), "--workers", "2", "--no-predictions", "--no-plot"]
+    run = cli(*args)
+    assert run.returncode == 0, run.stderr
+    header = (out / "campaign.csv").read_text().splitlines()[0].split(",")
+    assert header[:6] == ["name", "path", "road", "speed_kmh", "status", "error"]
+    rows = {r["name"]: r for r in read_rows(out / "campaign.csv")}
+    assert (rows["base"]["road"], rows["soft"]["speed_kmh"], rows["damped"]["road"]) == ("arterial", "50", "highway")
+    settings = {n: json.loads((out / n / "summary.json").read_text())["settings"] for n in rows}
+    assert settings["base"]["model.K_n_per_m"] == 330000.0 and settings["soft"]["model.K_n_per_m"] == 200000.0
+    assert settings["damped"]["model.C_ns_per_m"] == 3000.0
+    # A softer support moves the vertical mode down (docs/model.md): the override did take effect.
+    assert float(rows["soft"]["psd_npts_vertical_peak_hz"]) < float(rows["base"]["psd_npts_vertical_peak_hz"])
+    assert rows["soft"]["patient_vertical_a_w_rms_m_s2"] != rows["base"]["patient_vertical_a_w_rms_m_s2"]
+
+    write("250000")  # one parameter changed: that row alone runs again
+    again = cli(*args)
+    assert again.returncode == 0, again.stderr
+    assert json.loads(again.stdout)["reused"] == 2
+    assert json.loads((out / "soft" / "summary.json").read_text())["settings"]["model.K_n_per_m"] == 250000.0
+
+
+@pytest.mark.parametrize(("manifest", "args", "message"), [
+    (None, ["missing_dir"], "missing_dir: no such file or directory"),
+    ("path,K_n_per_m\n{r}/small1,stiff\n", [], "K_n_per_m must be a double"),
+    ("path,road\n{r}/nowhere.mcap,x\n", [], "nowhere.mcap: no such file or directory"),
+    ("path,road\n", [], "a header but no recordings"),
+    ("path,status\n{r}/small1,x\n", [], "column status is a column of campaign.csv"),
+    (None, ["small1", "--workers", "0"], "--workers must be at least 1"),
+])
+def test_usage_errors_are_one_line_and_exit_2(recordings: Path, tmp_path: Path, manifest: str | None,
+                                              args: list[str], message: str) -> None:
+    inputs = [str(recordings / a) if not a.startswith("-") and not a.isdigit() else a for a in args]
+    if manifest is not None:
+        (tmp_path / "m.csv").write_text(manifest.format(r=recordings))
+        inputs = [str(tmp_path / "m.csv"), *inputs]
+    run = cli("batch", *inputs, "--out", str(tmp_path / "out"))
+    assert run.returncode == 2
+    assert run.stderr.count("\n") == 1 and message in run.stderr and "Traceback" not in run.stderr
+    assert not (tmp_path / "out").exists()  # refused before anything was written
+
+
+def test_a_worker_over_its_memory_limit_is_retried_once_then_reported(recordings: Path, tmp_path: Path) -> None:
+    # A real cause of worker death: the paper's 278 s at 1 kHz peaks near 620 MB in a worker (README
+    # "Campaigns"; about 250 MB of it the worker's own), over a 450 MiB limit, so Dask's nanny kills
+    # the worker (at 95 % of the limit) and restarts it, the scheduler retries the recording once,
+    # the worker dies again, and the recording is reported.
+    big = small_bag(tmp_path / "long", 5, duration_s=278.0, rate_hz=1000.0)
+    out = tmp_path / "campaign"
+    run = cli("batch", str(recordings / "small1"), str(big), "--out", str(out), "--workers", "1",
+              "--memory-limit", "450MiB", "--no-plot")
+    assert run.returncode == 1, run.stderr
+    rows = {r["name"]: r for r in read_rows(out / "campaign.csv")}
+    assert rows["small1"]["status"] == "ok"
+    assert rows["long"]["status"] == "error" and "died on every attempt" in rows["long"]["error"]
+
+
+def test_sigterm_shuts_the_cluster_down_and_leaves_no_process(recordings: Path, tmp_path: Path) -> None:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-m", "npts_roll.cli.main", "batch", str(recordings / "arterial"),
+                             str(recordings / "small1"), "--out", str(tmp_path / "out"), "--workers", "2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        parent = psutil.Process(proc.pid)
+        deadline = time.monotonic() + 60
+        children: list[psutil.Process] = []
+        while time.monotonic() < deadline and len(children) < 2:  # both workers up
+            children = [c for c in parent.children(recursive=True) if "spawn_main" in " ".join(c.cmdline())]
+            time.sleep(0.2)
+        assert len(children) >= 2
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 143, err
+    assert "interrupted by SIGTERM" in err and "Traceback" not in err
+    _, alive = psutil.wait_procs(children, timeout=10)
+    assert not alive

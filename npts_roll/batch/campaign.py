@@ -78,7 +78,8 @@ def dask_client(*, workers: int | None = None, scheduler: str | None = None,
     if scheduler is not None:
         try:
             with _signals_deferred():
-                client = Client(scheduler, timeout="30s")
+                # distributed.comm.timeouts.connect (30 s by default; DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT)
+                client = Client(scheduler, timeout=dask.config.get("distributed.comm.timeouts.connect"))
         except (OSError, TimeoutError, ValueError) as exc:
             raise InputDataError(f"cannot reach the Dask scheduler at {scheduler}: {one_line(str(exc))}") from None
         try:

@@ -289,3 +289,22 @@ def test_sigterm_shuts_the_cluster_down_and_leaves_no_process(recordings: Path, 
     assert "interrupted by SIGTERM" in err and "Traceback" not in err
     _, alive = psutil.wait_procs(children, timeout=10)
     assert not alive
+
+
+def test_fit_runs_where_a_recording_holds_measured_imus_and_equals_the_fit_verb(recordings: Path, tmp_path: Path) -> None:
+    out = tmp_path / "campaign"
+    run = cli("batch", str(recordings / "arterial"), str(recordings / "logger.csv"), str(recordings / "small1"),
+              "--out", str(out), "--workers", "2", "--fit", "--no-plot", "--no-predictions")
+    assert run.returncode == 0, run.stderr
+    rows = {r["name"]: r for r in read_rows(out / "campaign.csv")}
+    assert rows["logger"]["fit_status"] == "not measured" and rows["logger"]["fit_K_n_per_m"] == ""
+    # 10 s is too short for the fit's 8 segments: refused with its reason, the replay's row kept.
+    assert rows["small1"]["status"] == "ok" and rows["small1"]["fit_status"] == "refused"
+    assert "32 s" in rows["small1"]["fit_problems"]
+    ref = cli("fit", str(recordings / "arterial"), "--json")
+    assert ref.returncode == 0, ref.stderr
+    fitted = json.loads(ref.stdout)
+    assert rows["arterial"]["fit_status"] == "ok"
+    for short, name in (("K", "K_n_per_m"), ("C", "C_ns_per_m"), ("k", "k_n_per_m"), ("c", "c_ns_per_m")):
+        assert float(rows["arterial"][f"fit_{name}"]) == fitted[short]
+    assert float(rows["arterial"]["fit_mode2_hz"]) == fitted["modes_hz"][1]

@@ -238,10 +238,11 @@ def test_manifest_labels_and_per_row_parameters_and_resume_on_a_changed_paramete
     ("path,road\n", [], "a header but no recordings"),
     ("path,status\n{r}/small1,x\n", [], "column status is a column of campaign.csv"),
     (None, ["small1", "--workers", "0"], "--workers must be at least 1"),
+    (None, ["small1", "--memory-limit", "lots"], "--memory-limit: 'lots' is not a size"),
 ])
 def test_usage_errors_are_one_line_and_exit_2(recordings: Path, tmp_path: Path, manifest: str | None,
                                               args: list[str], message: str) -> None:
-    inputs = [str(recordings / a) if not a.startswith("-") and not a.isdigit() else a for a in args]
+    inputs = [str(recordings / args[0]), *args[1:]] if args else []
     if manifest is not None:
         (tmp_path / "m.csv").write_text(manifest.format(r=recordings))
         inputs = [str(tmp_path / "m.csv"), *inputs]

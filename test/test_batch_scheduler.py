@@ -52,13 +52,15 @@ def cluster(tmp_path: Path) -> Iterator[str]:
     address = f"tcp://127.0.0.1:{port}"
     env = {**os.environ, "PYTHONPATH": str(REPO), "DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "1"}
     log = (tmp_path / "dask.log").open("wb")
+    worker_dir = tmp_path / "worker"  # not where the batch runs: relative paths would not resolve there
+    worker_dir.mkdir()
     procs: list[subprocess.Popen[bytes]] = []
     try:
         procs.append(subprocess.Popen([str(DASK), "scheduler", "--host", "127.0.0.1", "--port", str(port),
                                        "--no-dashboard"], env=env, stdout=log, stderr=log, start_new_session=True))
         procs.append(subprocess.Popen([str(DASK), "worker", address, "--nthreads", "1", "--nworkers", "1",
                                        "--no-dashboard", "--host", "127.0.0.1"], env=env, stdout=log, stderr=log,
-                                      start_new_session=True, cwd=tmp_path))
+                                      start_new_session=True, cwd=worker_dir))
         from distributed import Client
 
         deadline = time.monotonic() + 60
@@ -86,8 +88,10 @@ def test_a_campaign_runs_on_an_existing_scheduler_and_worker(cluster: str, tmp_p
     (bags / "broken.db3").write_bytes(b"SQLite format 3\x00" + b"\x00" * 200)  # a torn sqlite file
     out = tmp_path / "campaign"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    run = subprocess.run([sys.executable, "-m", "npts_roll.cli.main", "batch", str(bags), "--out", str(out),
-                          "--scheduler", cluster, "--no-plot"], capture_output=True, text=True, timeout=300, env=env)
+    # Relative to the batch's own directory, which the worker does not share.
+    run = subprocess.run([sys.executable, "-m", "npts_roll.cli.main", "batch", "bags", "--out", "campaign",
+                          "--scheduler", cluster, "--no-plot"], capture_output=True, text=True, timeout=300, env=env,
+                         cwd=tmp_path)
     assert run.returncode == 1, run.stderr
     assert f"on the Dask scheduler at {cluster}" in run.stderr and "Traceback" not in run.stderr
     with (out / "campaign.csv").open(newline="") as fh:

@@ -6,7 +6,8 @@ An input is
   ``.db3`` file, a ROS 1 ``.bag``;
 * a CSV recording (:mod:`npts_roll.io.csvio`);
 * a directory, searched recursively (sorted) for the above; hidden entries, the campaign's own
-  output directory and any other campaign's (a directory holding a ``campaign.csv``) are skipped;
+  output directory and any other outputs (a directory holding a ``campaign.csv`` or a replay's
+  ``summary.json``) are skipped;
 * a manifest: a CSV file whose header has a ``path`` column. Each row is one recording; a
   relative path is taken from the manifest's folder. Optional columns: ``name`` (its output
   directory), ``topic``, ``params`` (a parameters file, relative to the manifest too), and any
@@ -99,8 +100,8 @@ def _walk(directory: Path, skip: Path | None) -> Iterable[Path]:
             continue
         if is_rosbag2_dir(entry):
             yield entry
-        elif entry.is_dir() and (entry / "campaign.csv").is_file():
-            continue  # another campaign's outputs (its predictions.mcap are bags too)
+        elif entry.is_dir() and any((entry / f).is_file() for f in ("campaign.csv", "summary.json")):
+            continue  # a campaign's or a replay's outputs (their predictions.mcap are bags too)
         elif entry.is_dir():
             yield from _walk(entry, skip)
         elif entry.is_file() and _is_recording_file(entry):

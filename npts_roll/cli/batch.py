@@ -75,6 +75,15 @@ def run_batch(args: argparse.Namespace) -> int:
     if args.memory_limit is not None and args.scheduler is not None:
         raise ParameterError("--memory-limit applies to the local cluster; an existing cluster's workers have "
                              "their own (dask worker --memory-limit)")
+    if args.memory_limit is not None and args.memory_limit != "auto":
+        from dask.utils import parse_bytes
+
+        try:
+            if parse_bytes(args.memory_limit) <= 0:
+                raise ValueError
+        except (ValueError, TypeError):
+            raise ParameterError(f"--memory-limit: {args.memory_limit!r} is not a size; write it as 2GiB, "
+                                 "500MB or auto") from None
     free = [n.strip() for n in args.fit_free.split(",") if n.strip()]
     unknown = [n for n in free if n not in ALIASES]
     if unknown:
@@ -82,7 +91,7 @@ def run_batch(args: argparse.Namespace) -> int:
     job = Job(write_mcap=not args.no_predictions, plot=not args.no_plot, resample_hz=args.resample,
               csv=csv_options(args), fit=args.fit, fit_band_hz=(args.fit_band[0], args.fit_band[1]),
               fit_free=tuple(ALIASES[n] for n in free))
-    out = Path(args.out)
+    out = Path(os.path.abspath(args.out))
     base_values = flat_values(settings_from(args.params, settings_overrides(args)))
     entries = collect(args.inputs, skip=out)
     values = [resolve_values(e, base_values) for e in entries]
@@ -91,8 +100,9 @@ def run_batch(args: argparse.Namespace) -> int:
     for entry, name, vals in zip(entries, names, values, strict=True):
         # The campaign's --topic names the bags' topic; a CSV recording has none.
         topic = entry.topic or (None if is_csv(entry.path) else args.topic)
-        recordings.append(Recording(name, str(entry.path), entry.labels, vals, topic,
-                                    fingerprint(entry.path, vals, topic, job)))
+        # Absolute: a worker of an existing cluster runs in a directory of its own.
+        path = os.path.abspath(entry.path)
+        recordings.append(Recording(name, path, entry.labels, vals, topic, fingerprint(path, vals, topic, job)))
     from ..batch.table import check_labels, label_names, write_campaign_csv
 
     fit_free = job.fit_free if job.fit else None

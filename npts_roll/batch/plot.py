@@ -71,6 +71,11 @@ def plot_campaign(path: Path, rows: Sequence[Mapping[str, Any]], out_dir: Path, 
                           fontsize=8)
     ax_aw.set_xlim(-0.6, max(len(groups) - 0.4, 0.6))
     ax_aw.set_yscale("log")
+    from matplotlib.ticker import FuncFormatter
+
+    # 0.5, 1, 2 rather than 5x10^-1: the zones are read off in m/s^2. Minor ticks labelled at 2, 3, 5.
+    ax_aw.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    ax_aw.yaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if f"{v:.0e}"[0] in "235" else ""))
     ax_aw.set_ylabel("patient vertical a_w (Wk) [m/s$^2$]")
     ax_aw.set_xlabel(label or "recording")
     ax_aw.grid(True, which="both", axis="y", alpha=0.3)

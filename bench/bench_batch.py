@@ -14,7 +14,7 @@ All measured in one run, side by side:
   RSS (``getrusage`` ru_maxrss, read in the worker with ``client.run``) above its warm RSS, which
   grows with the record's length; scaled to an hour.
 
-    python bench/bench_batch.py [--n 8] [--duration 60] [--rate 500] [--dir out/bench_batch]
+    python bench/bench_batch.py [--n 8] [--rounds 3] [--duration 60] [--rate 500] [--dir out/bench_batch]
 """
 
 from __future__ import annotations
@@ -70,25 +70,31 @@ def _recording(path: Path, name: str) -> Recording:
     return Recording(name, str(path), {}, values, None, fingerprint(path, values, None, Job()))
 
 
-def throughput(work: Path, n: int, duration_s: float, rate_hz: float) -> None:
+def throughput(work: Path, n: int, duration_s: float, rate_hz: float, rounds: int) -> None:
     recs = work / "recordings"
     for i in range(n):
         _bag(recs / f"drive{i:02d}", 10 + i, duration_s, rate_hz)
-    seq_out = work / "sequential"
-    shutil.rmtree(seq_out, ignore_errors=True)
-    t_seq = sum(_timed([*CLI, "replay", str(recs / f"drive{i:02d}"), "--offline", "--out", str(seq_out / str(i))])
-                for i in range(n))
-    walls = {}
-    for workers in (1, 2):
-        out = work / f"batch{workers}"
-        shutil.rmtree(out, ignore_errors=True)
-        walls[workers] = _timed([*CLI, "batch", str(recs), "--out", str(out), "--workers", str(workers)])
+    walls: dict[str, list[float]] = {"sequential": [], "1": [], "2": []}
+    for _ in range(rounds):  # interleaved: a busy spell of the shared machine hits every configuration
+        seq_out = work / "sequential"
+        shutil.rmtree(seq_out, ignore_errors=True)
+        walls["sequential"].append(sum(
+            _timed([*CLI, "replay", str(recs / f"drive{i:02d}"), "--offline", "--out", str(seq_out / str(i))])
+            for i in range(n)))
+        for workers in (1, 2):
+            out = work / f"batch{workers}"
+            shutil.rmtree(out, ignore_errors=True)
+            walls[str(workers)].append(_timed([*CLI, "batch", str(recs), "--out", str(out), "--workers", str(workers)]))
+    best = {k: min(v) for k, v in walls.items()}
+    t_seq = best["sequential"]
     print(f"{n} recordings of {duration_s:g} s at {rate_hz:g} Hz (floor + 2 body IMUs), every output written, "
-          f"on {os.cpu_count()} cores:")
+          f"on {os.cpu_count()} cores, best of {rounds} interleaved rounds:")
     print(f"  sequential replay --offline processes: {t_seq:7.1f} s  ({t_seq / n:.2f} s per recording)")
-    for workers, wall in walls.items():
-        print(f"  batch --workers {workers}:                  {wall:7.1f} s  speed-up {t_seq / wall:4.2f}x")
-    print(f"  2 workers over 1: {walls[1] / walls[2]:.2f}x")
+    for workers in (1, 2):
+        wall = best[str(workers)]
+        print(f"  batch --workers {workers}:                  {wall:7.1f} s  speed-up {t_seq / wall:4.2f}x "
+              f"(all rounds: {', '.join(f'{w:.1f}' for w in walls[str(workers)])} s)")
+    print(f"  2 workers over 1: {best['1'] / best['2']:.2f}x")
 
 
 def overhead(work: Path, m: int) -> None:
@@ -166,13 +172,14 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=8, help="recordings (default 8)")
     parser.add_argument("--duration", type=float, default=60.0, help="each recording's length [s] (default 60)")
     parser.add_argument("--rate", type=float, default=500.0, help="IMU rate [Hz] (default 500)")
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds of the throughput runs (default 3)")
     parser.add_argument("--tasks", type=int, default=40, help="tasks of the overhead measurement (default 40)")
     parser.add_argument("--dir", type=Path, default=Path("out/bench_batch"))
     parser.add_argument("--skip", nargs="*", default=[], choices=["throughput", "overhead", "memory"])
     args = parser.parse_args()
     args.dir.mkdir(parents=True, exist_ok=True)
     if "throughput" not in args.skip:
-        throughput(args.dir, args.n, args.duration, args.rate)
+        throughput(args.dir, args.n, args.duration, args.rate, args.rounds)
     if "overhead" not in args.skip:
         overhead(args.dir, args.tasks)
     if "memory" not in args.skip:

@@ -7,6 +7,7 @@ a corrupt recording. Every number of a row is checked against the ``summary.json
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import os
@@ -259,12 +260,28 @@ def test_a_worker_over_its_memory_limit_is_retried_once_then_reported(recordings
     # the worker dies again, and the recording is reported.
     big = small_bag(tmp_path / "long", 5, duration_s=278.0, rate_hz=1000.0)
     out = tmp_path / "campaign"
-    run = cli("batch", str(recordings / "small1"), str(big), "--out", str(out), "--workers", "1",
-              "--memory-limit", "450MiB", "--no-plot")
-    assert run.returncode == 1, run.stderr
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-m", "npts_roll.cli.main", "batch", str(recordings / "small1"), str(big),
+                             "--out", str(out), "--workers", "1", "--memory-limit", "450MiB", "--no-plot"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    workers: set[int] = set()  # every worker process the nanny started, seen by pid
+    try:
+        parent = psutil.Process(proc.pid)
+        while proc.poll() is None:
+            with contextlib.suppress(psutil.Error):  # a child that ended while we looked
+                workers |= {c.pid for c in parent.children(recursive=True) if "spawn_main" in " ".join(c.cmdline())}
+            time.sleep(0.05)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 1, err
     rows = {r["name"]: r for r in read_rows(out / "campaign.csv")}
     assert rows["small1"]["status"] == "ok"
     assert rows["long"]["status"] == "error" and "died on every attempt" in rows["long"]["error"]
+    # The first worker and one per death: two deaths (the first try and its one retry) make three.
+    assert len(workers) >= 3, workers
 
 
 def test_sigterm_shuts_the_cluster_down_and_leaves_no_process(recordings: Path, tmp_path: Path) -> None:

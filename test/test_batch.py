@@ -207,7 +207,8 @@ def test_manifest_labels_and_per_row_parameters_and_resume_on_a_changed_paramete
             "path,name,road,speed_kmh,K_n_per_m,params\n"
             f"{rel}/small1,base,arterial,50,,\n"
             f"{rel}/small1,soft,arterial,50,{k_soft},\n"
-            f"{rel}/small2,damped,highway,90,,stiff.yaml\n")
+            f"{rel}/small2,damped,highway,90,,stiff.yaml\n"
+            f"{os.path.relpath(REPO / 'test' / 'data' / 'real', folder)}/test2.bag,jackal,campus,5,,\n")  # ROS 1
 
     write("200000")
     out = tmp_path / "campaign"
@@ -221,6 +222,9 @@ def test_manifest_labels_and_per_row_parameters_and_resume_on_a_changed_paramete
     settings = {n: json.loads((out / n / "summary.json").read_text())["settings"] for n in rows}
     assert settings["base"]["model.K_n_per_m"] == 330000.0 and settings["soft"]["model.K_n_per_m"] == 200000.0
     assert settings["damped"]["model.C_ns_per_m"] == 3000.0
+    # The Jackal's 50 Hz IMU: metrics band-limited to 20 Hz (0.4 fs), and the row says so.
+    assert (rows["jackal"]["rate_hz"], rows["jackal"]["band_limit_hz"]) == ("50.0", "20.0")
+    assert "0.5-20 Hz only" in rows["jackal"]["warnings"]
     # A softer support moves the vertical mode down (docs/model.md): the override did take effect.
     assert float(rows["soft"]["psd_npts_vertical_peak_hz"]) < float(rows["base"]["psd_npts_vertical_peak_hz"])
     assert rows["soft"]["patient_vertical_a_w_rms_m_s2"] != rows["base"]["patient_vertical_a_w_rms_m_s2"]
@@ -228,7 +232,7 @@ def test_manifest_labels_and_per_row_parameters_and_resume_on_a_changed_paramete
     write("250000")  # one parameter changed: that row alone runs again
     again = cli(*args)
     assert again.returncode == 0, again.stderr
-    assert json.loads(again.stdout)["reused"] == 2
+    assert json.loads(again.stdout)["reused"] == 3
     assert json.loads((out / "soft" / "summary.json").read_text())["settings"]["model.K_n_per_m"] == 250000.0
 
 

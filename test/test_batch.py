@@ -241,6 +241,7 @@ def test_manifest_labels_and_per_row_parameters_and_resume_on_a_changed_paramete
     ("path,K_n_per_m\n{r}/small1,stiff\n", [], "K_n_per_m must be a double"),
     ("path,road\n{r}/nowhere.mcap,x\n", [], "nowhere.mcap: no such file or directory"),
     ("path,road\n", [], "a header but no recordings"),
+    ("path,road\n{r}/small1,x,extra\n", [], "row 1: more cells than columns"),
     ("path,status\n{r}/small1,x\n", [], "column status is a column of campaign.csv"),
     (None, ["small1", "--workers", "0"], "--workers must be at least 1"),
     (None, ["small1", "--memory-limit", "lots"], "--memory-limit: 'lots' is not a size"),

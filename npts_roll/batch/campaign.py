@@ -90,7 +90,8 @@ def dask_client(*, workers: int | None = None, scheduler: str | None = None,
     n = workers or os.cpu_count() or 1
     with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES}):
         with _signals_deferred():
-            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+            # The scheduler's HTTP endpoint on a free port (":0"): two campaigns at once do not meet on 8787.
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                                    silence_logs=logging.CRITICAL, memory_limit=memory_limit or "auto")
         try:
             with _signals_deferred():

@@ -63,7 +63,7 @@ class Entry:
     topic: str | None = None
     name: str | None = None
     source: str = ""
-    """Where it came from, for messages (``manifest.csv line 3``)."""
+    """Where it came from, for messages (``manifest.csv row 3``)."""
 
 
 def is_rosbag2_dir(path: Path) -> bool:
@@ -119,24 +119,34 @@ def _known_parameter(column: str) -> str | None:
 
 def read_manifest(path: Path) -> list[Entry]:
     """The rows of a manifest, with their labels, parameter overrides and files resolved."""
-    base = path.parent
-    with path.open(newline="", encoding="utf-8-sig") as fh:
-        lines = [line for line in fh if line.strip() and not line.lstrip().startswith("#")]
+    try:
+        with path.open(newline="", encoding="utf-8-sig") as fh:
+            lines = [line for line in fh if line.strip() and not line.lstrip().startswith("#")]
+    except UnicodeDecodeError as exc:
+        raise InputDataError(f"manifest {path}: not UTF-8 text (byte {exc.start})") from None
     if not lines:
         raise InputDataError(f"manifest {path}: it is empty")
     sep = max((",", ";", "\t"), key=lines[0].count)
     reader = csv.DictReader(lines, delimiter=sep)
     header = [h.strip() for h in reader.fieldnames or []]
     reader.fieldnames = header
-    lower = {h.lower(): h for h in header}
     if len(set(header)) != len(header):
         raise InputDataError(f"manifest {path}: a column name is given twice in its header")
+    try:
+        return _manifest_rows(path, reader, header)
+    except csv.Error as exc:
+        raise InputDataError(f"manifest {path}: {exc}") from None
+
+
+def _manifest_rows(path: Path, reader: csv.DictReader[str], header: list[str]) -> list[Entry]:
+    base = path.parent
+    lower = {h.lower(): h for h in header}
     entries = []
-    for line_no, row in enumerate(reader, start=2):
+    for row_no, row in enumerate(reader, start=1):  # rows of recordings (comments and blank lines not counted)
+        where = f"manifest {path} row {row_no}"
         if None in row:
-            raise InputDataError(f"manifest {path} line {line_no}: more cells than columns in the header")
+            raise InputDataError(f"{where}: more cells than columns in the header")
         cells = {k: (v or "").strip() for k, v in row.items()}
-        where = f"manifest {path} line {line_no}"
         raw = cells.get(lower["path"], "")
         if not raw:
             raise InputDataError(f"{where}: the path cell is empty")
@@ -152,10 +162,7 @@ def read_manifest(path: Path) -> list[Entry]:
             elif text:
                 overrides[param] = parse_value(text)
         if overrides:
-            try:
-                overrides = check_values(overrides, source=where)
-            except ParameterError as exc:
-                raise ParameterError(str(exc)) from None
+            overrides = check_values(overrides, source=where)
         params_cell = cells.get(lower.get("params", ""), "") if "params" in lower else ""
         params_file = None
         if params_cell:

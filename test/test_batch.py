@@ -23,6 +23,7 @@ import psutil
 import pytest
 
 from npts_roll.batch.inputs import collect, unique_names
+from npts_roll.batch.plot import caveats
 from npts_roll.core.params import RollParams
 from npts_roll.tools.makebag import BagSpec, make_bag
 from npts_roll.tools.settings import Settings, flat_values
@@ -208,7 +209,8 @@ def test_manifest_labels_and_per_row_parameters_and_resume_on_a_changed_paramete
             f"{rel}/small1,base,arterial,50,,\n"
             f"{rel}/small1,soft,arterial,50,{k_soft},\n"
             f"{rel}/small2,damped,highway,90,,stiff.yaml\n"
-            f"{os.path.relpath(REPO / 'test' / 'data' / 'real', folder)}/test2.bag,jackal,campus,5,,\n")  # ROS 1
+            f"{os.path.relpath(REPO / 'test' / 'data' / 'real', folder)}/test2.bag,jackal,campus,5,,\n"  # ROS 1
+            f"{os.path.relpath(REPO / 'test' / 'data' / 'real', folder)}/test1.bag,husky,campus,5,,\n")  # on its side
 
     write("200000")
     out = tmp_path / "campaign"
@@ -225,6 +227,10 @@ def test_manifest_labels_and_per_row_parameters_and_resume_on_a_changed_paramete
     # The Jackal's 50 Hz IMU: metrics band-limited to 20 Hz (0.4 fs), and the row says so.
     assert (rows["jackal"]["rate_hz"], rows["jackal"]["band_limit_hz"]) == ("50.0", "20.0")
     assert "0.5-20 Hz only" in rows["jackal"]["warnings"]
+    # The Husky's IMU lies on its side (gravity on +y): with the default mounting its numbers are
+    # suspect, and its row says so in a column of its own, not only in the warnings text.
+    assert [rows[n]["gravity_check"] for n in ("base", "jackal", "husky")] == ["ok", "ok", "warn"]
+    assert "mounted on its side" in rows["husky"]["warnings"]
     # A softer support moves the vertical mode down (docs/model.md): the override did take effect.
     assert float(rows["soft"]["psd_npts_vertical_peak_hz"]) < float(rows["base"]["psd_npts_vertical_peak_hz"])
     assert rows["soft"]["patient_vertical_a_w_rms_m_s2"] != rows["base"]["patient_vertical_a_w_rms_m_s2"]
@@ -232,7 +238,7 @@ def test_manifest_labels_and_per_row_parameters_and_resume_on_a_changed_paramete
     write("250000")  # one parameter changed: that row alone runs again
     again = cli(*args)
     assert again.returncode == 0, again.stderr
-    assert json.loads(again.stdout)["reused"] == 3
+    assert json.loads(again.stdout)["reused"] == 4
     assert json.loads((out / "soft" / "summary.json").read_text())["settings"]["model.K_n_per_m"] == 250000.0
 
 
@@ -331,3 +337,10 @@ def test_fit_runs_where_a_recording_holds_measured_imus_and_equals_the_fit_verb(
     for short, name in (("K", "K_n_per_m"), ("C", "C_ns_per_m"), ("k", "k_n_per_m"), ("c", "c_ns_per_m")):
         assert float(rows["arterial"][f"fit_{name}"]) == fitted[short]
     assert float(rows["arterial"]["fit_mode2_hz"]) == fitted["modes_hz"][1]
+
+
+def test_campaign_figure_writes_each_caveat_beside_its_point() -> None:
+    # campaign.png draws a red ring and this text beside a row whose numbers are qualified.
+    assert caveats({"band_limit_hz": 80.0, "gravity_check": "ok"}) == ""
+    assert caveats({"band_limit_hz": 12.0053, "gravity_check": "warn"}) == "0.5-12 Hz only, mounting?"
+    assert caveats({"band_limit_hz": None, "gravity_check": "not checked"}) == ""

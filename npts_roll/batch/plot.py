@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from ..analysis.iso2631 import ISO_BAND_HZ
 from .task import OK
 
 #: Marker colour per health zone (ISO 2631-1 Annex B: below, within, above the caution zone).
@@ -52,6 +53,7 @@ def plot_campaign(path: Path, rows: Sequence[Mapping[str, Any]], out_dir: Path, 
     fig = Figure(figsize=(9, 8), dpi=100)
     ax_aw, ax_psd = fig.subplots(2, 1)
     zones_seen: set[str] = set()
+    caveated = 0
     for gi, g in enumerate(groups):
         members = [r for r in ok if group(r) == g and r.get("patient_vertical_a_w_rms_m_s2") is not None]
         offsets = np.linspace(-0.25, 0.25, len(members)) if len(members) > 1 else np.zeros(len(members))
@@ -61,10 +63,19 @@ def plot_campaign(path: Path, rows: Sequence[Mapping[str, Any]], out_dir: Path, 
             if lo is not None and hi is not None:
                 ax_aw.add_patch(_rect(x, float(lo), float(hi)))
             zone = str(r.get("patient_vertical_health_zone") or "")
-            ax_aw.plot([x], [float(r["patient_vertical_a_w_rms_m_s2"])], "o", ms=7,
+            a_w = float(r["patient_vertical_a_w_rms_m_s2"])
+            ax_aw.plot([x], [a_w], "o", ms=7,
                        color=ZONE_COLOURS.get(zone, "0.3"), mec="k", mew=0.6,
                        label=None if zone in zones_seen else f"zone: {zone or 'none'}")
             zones_seen.add(zone)
+            # A number with a caveat must not read like one without: the caveat is written beside it.
+            caveat = caveats(r)
+            if caveat:
+                ax_aw.plot([x], [a_w], "o", ms=13, mfc="none", mec="tab:red", mew=1.2,
+                           label=None if caveated else "caveat (see campaign.csv warnings)")
+                ax_aw.annotate(caveat, (x, a_w), xytext=(9, -3), textcoords="offset points", fontsize=7,
+                               color="tab:red")
+                caveated += 1
     ax_aw.add_patch(_rect(-10.0, 1.0, 1.0, label="ISO 2631-1 Annex B caution zone at the record's duration"))
     ax_aw.set_xticks(range(len(groups)))
     ax_aw.set_xticklabels(groups, rotation=30 if len(groups) > 6 else 0, ha="right" if len(groups) > 6 else "center",
@@ -105,6 +116,17 @@ def plot_campaign(path: Path, rows: Sequence[Mapping[str, Any]], out_dir: Path, 
     fig.subplots_adjust(left=0.1, right=0.97, top=0.92, bottom=0.08, hspace=0.4)
     FigureCanvasAgg(fig).print_png(path)
     return path
+
+
+def caveats(row: Mapping[str, Any]) -> str:
+    """What qualifies a row's metrics, short: a band narrower than ISO 2631-1's, a suspect mounting."""
+    out = []
+    band = row.get("band_limit_hz")
+    if band is not None and float(band) < ISO_BAND_HZ[1]:
+        out.append(f"{ISO_BAND_HZ[0]:g}-{float(band):.3g} Hz only")
+    if row.get("gravity_check") == "warn":
+        out.append("mounting?")
+    return ", ".join(out)
 
 
 def _rect(x: float, lo: float, hi: float, *, label: str | None = None) -> Any:

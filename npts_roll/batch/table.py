@@ -22,7 +22,7 @@ HEAD = ("name", "path")
 STATUS = ("status", "error")
 RESULTS = (
     "topic", "duration_s", "rate_hz", "messages_read", "answered", "rejected", "decode_rejected", "resets",
-    "band_limit_hz", "floor_vertical_rms_m_s2", "patient_vertical_rms_m_s2",
+    "band_limit_hz", "gravity_check", "floor_vertical_rms_m_s2", "patient_vertical_rms_m_s2",
     "patient_vertical_a_w_rms_m_s2", "patient_vertical_vdv_m_s175", "patient_vertical_mtvv_exp_m_s2",
     "patient_vertical_crest_factor", "patient_vertical_health_zone",
     "patient_vertical_hgcz_lower_m_s2", "patient_vertical_hgcz_upper_m_s2",

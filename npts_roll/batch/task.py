@@ -224,6 +224,7 @@ def summary_columns(summary: Mapping[str, Any], psd_csv: Path) -> dict[str, Any]
         "decode_rejected": _total(summary.get("decode_rejected")),
         "resets": _total(summary.get("resets")),
         "band_limit_hz": summary.get("band_limit_hz"),
+        "gravity_check": _gravity(summary.get("gravity_check")),
         "floor_vertical_rms_m_s2": summary.get("floor_vertical_rms_m_s2"),
         "patient_vertical_rms_m_s2": summary.get("patient_vertical_rms_m_s2"),
         "patient_vertical_a_w_rms_m_s2": vert.get("a_w_rms_m_s2"),
@@ -241,6 +242,13 @@ def summary_columns(summary: Mapping[str, Any], psd_csv: Path) -> dict[str, Any]
     cols.update(psd_peaks(psd_csv, measured, prefix="measured_"))
     cols["warnings"] = "; ".join(one_line(w) for w in summary.get("warnings") or ())
     return cols
+
+
+def _gravity(check: Any) -> str:
+    """``ok``, ``warn`` (the mounting looks wrong: the numbers are suspect) or ``not checked``."""
+    if not isinstance(check, Mapping):
+        return "not checked"
+    return "ok" if check.get("ok") else "warn"
 
 
 def fit_columns(rec: Recording, job: Job, settings: Settings, summary: Mapping[str, Any]) -> dict[str, Any]:

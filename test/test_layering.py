@@ -16,7 +16,7 @@ from pathlib import Path
 
 PKG = Path(__file__).resolve().parents[1] / "npts_roll"
 #: Layer rank of each subpackage; equal ranks may not import each other.
-RANK = {"core": 0, "analysis": 1, "sim": 1, "io": 2, "tools": 3, "ros": 4, "cli": 5}
+RANK = {"core": 0, "analysis": 1, "sim": 1, "io": 2, "tools": 3, "ros": 4, "dashboard": 4, "cli": 5}
 #: Modules still over the size limit, to be split by idea; the list may only shrink.
 OVER_LIMIT: set[str] = set()
 MAX_LINES = 700

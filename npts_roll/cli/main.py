@@ -92,6 +92,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "make-bag": ("npts_roll.cli.make_bag", "generate a synthetic road-test bag"),
     "fit": ("npts_roll.cli.fit", "identify stiffness and damping from a bag's measured spectra"),
     "monitor": ("npts_roll.cli.monitor", "watch the node's topics in the terminal"),
+    "dashboard": ("npts_roll.cli.dashboard", "serve the node's topics to Foxglove and a live web page"),
 }
 
 

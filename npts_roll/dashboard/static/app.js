@@ -1,0 +1,273 @@
+// npts-roll dashboard page: a Foxglove WebSocket client of the dashboard's JSON channels.
+//
+// Protocol (foxglove.sdk.v1, the Foxglove WebSocket protocol, https://github.com/foxglove/ws-protocol
+// docs/spec.md): the server sends text frames "serverInfo" and "advertise" ({channels: [{id, topic,
+// encoding, schemaName, schema}]}); the client sends {op: "subscribe", subscriptions: [{id,
+// channelId}]}; data comes as binary frames, opcode 0x01 "Message Data": u8 opcode, u32 LE
+// subscription id, u64 LE log time [ns], then the payload (here UTF-8 JSON).
+"use strict";
+
+const STRIP_S = 20;              // strip chart span [s]
+const REDRAW_MS = 200;           // charts redrawn at most 5 times a second (a tablet's CPU)
+const RECONNECT_MS = 2000;
+
+const dash = {                   // debug and test view of the page's state
+  connected: false, serverInfo: null, advertised: [], subscribed: {}, messages: {},
+  points: { strip: 0, psd: 0 }, metrics: null, status: null, serverStatus: [], errors: [],
+};
+window.__dashboard = dash;
+
+const $ = (id) => document.getElementById(id);
+const fmt = (v, digits = 3) => (v === null || v === undefined || !isFinite(v)) ? "–" : Number(v).toPrecision(digits);
+
+// --- charts ---------------------------------------------------------------------------------------
+
+const COLORS = { patient: "#ff8a3d", npts: "#4da3ff", floor_vertical: "#a0a8b0", npts_vertical: "#4da3ff",
+                 patient_vertical: "#ff8a3d", npts_roll: "#52c77a" };
+const AXIS = { stroke: "#c7d0da", grid: { stroke: "#2c3846", width: 1 }, ticks: { stroke: "#2c3846" } };
+const strip = { patient: { t: [], z: [] }, npts: { t: [], z: [] } };
+const psd = {};                  // key -> latest dashboard/psd message
+let stripPlot = null, psdPlot = null, dirty = false;
+
+function chartSize(el) {
+  const w = Math.max(280, el.clientWidth);
+  return { width: w, height: Math.max(240, Math.min(420, Math.round(w * 0.38))) };
+}
+
+function makeCharts() {
+  const stripEl = $("strip"), psdEl = $("psd");
+  stripPlot = new uPlot({
+    ...chartSize(stripEl),
+    scales: { x: { time: true }, y: { auto: true } },
+    series: [
+      {},
+      { label: "patient (m/s²)", stroke: COLORS.patient, width: 1.5, spanGaps: true },
+      { label: "NPTS (m/s²)", stroke: COLORS.npts, width: 1.5, spanGaps: true },
+    ],
+    axes: [{ ...AXIS }, { ...AXIS, label: "vertical acceleration [m/s²]", size: 70 }],
+  }, [[], [], []], stripEl);
+  psdPlot = new uPlot({
+    ...chartSize(psdEl),
+    scales: { x: { time: false, distr: 3 }, y: { distr: 3 }, r: { distr: 3 } },
+    series: [
+      { label: "f [Hz]" },
+      { label: "floor vertical", stroke: COLORS.floor_vertical, width: 1.5, spanGaps: true, scale: "y" },
+      { label: "NPTS vertical", stroke: COLORS.npts_vertical, width: 2, spanGaps: true, scale: "y" },
+      { label: "patient vertical", stroke: COLORS.patient_vertical, width: 2, spanGaps: true, scale: "y" },
+      { label: "NPTS roll (right axis)", stroke: COLORS.npts_roll, width: 1.5, dash: [6, 4], spanGaps: true, scale: "r" },
+    ],
+    axes: [
+      { ...AXIS, label: "frequency [Hz]" },
+      { ...AXIS, scale: "y", label: "PSD [(m/s²)²/Hz]", size: 80 },
+      { ...AXIS, scale: "r", side: 1, label: "roll PSD [(rad/s²)²/Hz]", size: 80, grid: { show: false } },
+    ],
+  }, [[1, 2], [null, null], [null, null], [null, null], [null, null]], psdEl);
+  window.addEventListener("resize", () => {
+    stripPlot.setSize(chartSize(stripEl));
+    psdPlot.setSize(chartSize(psdEl));
+  });
+}
+
+function positive(f, p) {          // a log axis has no room for 0 Hz or a zero PSD
+  const xs = [], ys = [];
+  for (let i = 0; i < f.length; i++) {
+    if (f[i] > 0) { xs.push(f[i]); ys.push(p[i] !== null && p[i] > 0 ? p[i] : null); }
+  }
+  return [xs, ys];
+}
+
+function redraw() {
+  if (!dirty) return;
+  dirty = false;
+  const tables = ["patient", "npts"].map((b) => [strip[b].t, strip[b].z]);
+  if (tables.some((t) => t[0].length)) {
+    const data = uPlot.join(tables.filter((t) => t[0].length ? true : (t[0].push(NaN), t[1].push(null), true)));
+    stripPlot.setData(data.map((col, i) => i === 0 ? col.map((x) => (isFinite(x) ? x : null)) : col));
+    dash.points.strip = strip.patient.t.length + strip.npts.t.length;
+  }
+  const keys = ["floor_vertical", "npts_vertical", "patient_vertical", "npts_roll"];
+  const have = keys.filter((k) => psd[k]);
+  if (have.length) {
+    const tables = keys.map((k) => psd[k] ? positive(psd[k].frequency_hz, psd[k].psd) : [[], []]);
+    const present = tables.filter((t) => t[0].length);
+    if (present.length) {
+      const joined = uPlot.join(present);
+      const cols = [joined[0]];
+      let j = 1;
+      for (const t of tables) cols.push(t[0].length ? joined[j++] : joined[0].map(() => null));
+      psdPlot.setData(cols);
+      dash.points.psd = present.reduce((n, t) => n + t[0].length, 0);
+    }
+  }
+}
+setInterval(redraw, REDRAW_MS);
+
+// --- messages -------------------------------------------------------------------------------------
+
+function onAccel(m) {
+  for (const body of ["patient", "npts"]) {
+    const s = strip[body], add = m[body];
+    if (!add || !add.t_s.length) continue;
+    if (s.t.length && add.t_s[0] < s.t[s.t.length - 1] - 1) { s.t = []; s.z = []; }   // a restart, a looped bag
+    for (let i = 0; i < add.t_s.length; i++) { s.t.push(add.t_s[i]); s.z.push(add.z_m_s2[i]); }
+  }
+  const newest = Math.max(...["patient", "npts"].map((b) => strip[b].t.length ? strip[b].t[strip[b].t.length - 1] : -Infinity));
+  for (const body of ["patient", "npts"]) {
+    const s = strip[body];
+    let cut = 0;
+    while (cut < s.t.length && s.t[cut] < newest - STRIP_S) cut++;
+    if (cut) { s.t.splice(0, cut); s.z.splice(0, cut); }
+  }
+  dirty = true;
+}
+
+function onPsd(m) {
+  psd[m.key] = m;
+  const peaks = ["floor_vertical", "npts_vertical", "patient_vertical", "npts_roll"]
+    .filter((k) => psd[k]).map((k) => `${k.replace("_", " ")} ${fmt(psd[k].peak_hz)} Hz [${psd[k].units}]`);
+  $("psd-peaks").textContent = "peaks: " + peaks.join(" · ") + (m.df_hz ? ` · bin ${fmt(m.df_hz)} Hz` : "");
+  dirty = true;
+}
+
+const COMFORT = ["not uncomfortable", "a little uncomfortable", "fairly uncomfortable", "uncomfortable",
+                 "very uncomfortable", "extremely uncomfortable"];
+const COMFORT_RANGES = ["< 0.315", "0.315–0.63", "0.5–1", "0.8–1.6", "1.25–2.5", "> 2"];
+
+function onMetrics(m) {
+  dash.metrics = m;
+  const v = m.vertical || {};
+  $("m-a_w").textContent = fmt(v.a_w_rms_m_s2);
+  $("m-running_rms").textContent = fmt(v.running_rms_exp_m_s2);
+  $("m-mtvv").textContent = fmt(v.mtvv_exp_m_s2);
+  $("m-vdv").textContent = fmt(v.vdv_m_s175);
+  $("m-crest").textContent = fmt(v.crest_factor);
+  $("m-duration").textContent = v.duration_s === null || v.duration_s === undefined ? "–" : v.duration_s.toFixed(0);
+  const zone = $("m-zone");
+  zone.textContent = v.health_zone || "–";
+  zone.className = "zone zone-" + (v.health_zone || "none");
+  $("m-hgcz").textContent = `caution zone ${fmt(v.hgcz_lower_m_s2)}–${fmt(v.hgcz_upper_m_s2)} m/s² for ` +
+    `${fmt((v.exposure_duration_s || 0) / 60, 2)} min (${v.health_method || "–"} method)` +
+    (v.band_limit_hz !== null && v.band_limit_hz < 80 ? ` · band-limited to ${fmt(v.band_limit_hz)} Hz` : "");
+  $("m-total").textContent = fmt(m.total_a_w_m_s2);
+  const on = (m.comfort || "").split(" to ");
+  $("comfort-scale").replaceChildren(...COMFORT.map((name, i) => {
+    const li = document.createElement("li");
+    li.textContent = `${name} (${COMFORT_RANGES[i]})`;
+    if (on.includes(name)) li.className = "on";
+    return li;
+  }));
+  const l = m.lateral || {};
+  $("m-lateral").textContent = `lateral (Wd): a_w ${fmt(l.a_w_rms_m_s2)} m/s² · MTVV ${fmt(l.mtvv_exp_m_s2)} m/s² · ` +
+    `VDV ${fmt(l.vdv_m_s175)} m/s^1.75 · zone ${l.health_zone || "–"}`;
+}
+
+function onStatus(s) {
+  dash.status = s;
+  const level = $("level");
+  level.textContent = s.level_name;
+  level.className = "pill " + ({ 0: "pill-ok", 1: "pill-warn", 2: "pill-err" }[s.level] || "pill-off");
+  $("s-input").textContent = s.input_rate_hz === null ? "–" : s.input_rate_hz.toFixed(0);
+  $("s-output").textContent = s.output_rate_hz ? s.output_rate_hz.toFixed(0) : "0";
+  $("s-answered").textContent = s.answered === null ? "–" : String(s.answered);
+  $("s-keeps").textContent = s.keeps_up || "–";
+  $("s-message").textContent = s.message ? `${s.node}: ${s.message}` : s.node;
+  showBanner();
+}
+
+function showBanner() {
+  const s = dash.status || { warnings: [], alerts: [] };
+  const lines = [...s.alerts.map((a) => ["alert", a]), ...s.warnings.map((w) => ["warn", w])];
+  if (!dash.connected) lines.unshift(["warn", "not connected to the dashboard's WebSocket; retrying"]);
+  const banner = $("banner");
+  banner.hidden = lines.length === 0;
+  banner.className = "banner" + (s.alerts.length ? " alert" : "");
+  $("banner-list").replaceChildren(...lines.map(([kind, text]) => {
+    const li = document.createElement("li");
+    li.textContent = (kind === "alert" ? "ALERT: " : "") + text;
+    return li;
+  }));
+}
+
+// --- Foxglove WebSocket client --------------------------------------------------------------------
+
+let config = null, nextSubId = 1;
+const byTopic = {};
+
+function handlers() {
+  const c = config.channels, h = {};
+  h[c["dashboard/accel"]] = onAccel;
+  h[c["dashboard/metrics"]] = onMetrics;
+  h[c["dashboard/status"]] = onStatus;
+  for (const k of config.psd_keys) h[c[`dashboard/psd/${k}`]] = onPsd;
+  return h;
+}
+
+function connect() {
+  const url = `ws://${location.hostname}:${config.foxglove_port}`;
+  $("ws-url").textContent = url;
+  const ws = new WebSocket(url, [config.subprotocol]);
+  ws.binaryType = "arraybuffer";
+  const subs = {};              // subscription id -> handler
+  const decoder = new TextDecoder();
+  const wanted = handlers();
+  ws.onopen = () => { dash.connected = true; setPill("connected", "pill-ok"); showBanner(); };
+  ws.onclose = () => {
+    dash.connected = false; setPill("disconnected", "pill-err"); showBanner();
+    setTimeout(connect, RECONNECT_MS);
+  };
+  ws.onmessage = (ev) => {
+    try {
+      if (typeof ev.data === "string") return onControl(ws, JSON.parse(ev.data), subs, wanted);
+      const view = new DataView(ev.data);
+      if (view.byteLength < 13 || view.getUint8(0) !== 0x01) return;   // only Message Data is used
+      const sub = subs[view.getUint32(1, true)];
+      if (!sub) return;
+      const msg = JSON.parse(decoder.decode(new Uint8Array(ev.data, 13)));
+      dash.messages[sub.topic] = (dash.messages[sub.topic] || 0) + 1;
+      sub.handler(msg);
+    } catch (err) {
+      dash.errors.push(String(err));
+      if (dash.errors.length > 20) dash.errors.shift();
+    }
+  };
+}
+
+function onControl(ws, msg, subs, wanted) {
+  if (msg.op === "serverInfo") {
+    dash.serverInfo = msg;
+  } else if (msg.op === "advertise") {
+    const subscriptions = [];
+    for (const ch of msg.channels) {
+      dash.advertised.push(ch.topic);
+      const handler = wanted[ch.topic];
+      if (!handler || byTopic[ch.topic] === ch.id && Object.values(subs).some((s) => s.channelId === ch.id)) continue;
+      const id = nextSubId++;
+      subs[id] = { topic: ch.topic, channelId: ch.id, handler };
+      byTopic[ch.topic] = ch.id;
+      subscriptions.push({ id, channelId: ch.id });
+      dash.subscribed[ch.topic] = id;
+    }
+    if (subscriptions.length) ws.send(JSON.stringify({ op: "subscribe", subscriptions }));
+  } else if (msg.op === "unadvertise") {
+    for (const [id, s] of Object.entries(subs)) if (msg.channelIds.includes(s.channelId)) delete subs[id];
+  } else if (msg.op === "status") {
+    dash.serverStatus.push(msg.message);
+  }
+}
+
+function setPill(text, cls) {
+  const el = $("connection");
+  el.textContent = text;
+  el.className = "pill " + cls;
+}
+
+async function start() {
+  makeCharts();
+  config = await (await fetch("config.json", { cache: "no-store" })).json();
+  dash.config = config;
+  $("namespace").textContent = config.namespace ? `namespace ${config.namespace}` : "";
+  onMetrics({ vertical: {}, lateral: {} });
+  connect();
+}
+
+start().catch((err) => { dash.errors.push(String(err)); setPill("failed: " + err, "pill-err"); });

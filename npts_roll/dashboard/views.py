@@ -1,0 +1,398 @@
+"""What the dashboard shows, as JSON: the node's topics decoded into plot-ready messages.
+
+Fed with the raw CDR of the node's topics (:meth:`DashboardState.on_message`) and a clock
+(:meth:`DashboardState.on_tick`), it returns the JSON messages to publish, each on one of the
+channels of :data:`JSON_CHANNELS`. Decoding goes through the topic contract
+(:mod:`npts_roll.io.topics`: PSD layout, metric names, enumerations, diagnostics keys) and the
+project's CDR decoder (:func:`npts_roll.io.cdr.decode_message`), as the terminal monitor reads
+them. No server, no ROS: the Foxglove side is :mod:`npts_roll.dashboard.server`.
+
+Messages (every number has its unit in its name or in ``units``; NaN is sent as ``null``):
+
+* ``dashboard/accel`` about 10 times a second: the patient's and the NPTS's vertical acceleration
+  (``linear.z``, up +, m/s^2) since the last message, decimated for display to the smallest and
+  largest value of each 20 ms of stamp time (two points per block, in time order), so a 1 kHz
+  signal is drawn as its true envelope with 100 points a second instead of 1000;
+* ``dashboard/psd/<key>`` per spectrum: ``frequency_hz``, ``psd``, ``units``, ``peak_hz``;
+* ``dashboard/metrics``: the patient's ISO 2631-1 metrics per axis, the health guidance caution
+  zone and the comfort reaction of the vibration total value;
+* ``dashboard/status`` on each diagnostics message of the node and at least once a second: level,
+  message, input rate, the node's warnings, and the alerts (threshold crossings, node gone).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+from ..core.errors import NptsRollError, ParameterError
+from ..io import topics
+from ..io.cdr import decode_message
+
+ACCEL_CHANNEL: Final = "dashboard/accel"
+METRICS_CHANNEL: Final = "dashboard/metrics"
+STATUS_CHANNEL: Final = "dashboard/status"
+PSD_CHANNELS: Final[Mapping[str, str]] = {key: f"dashboard/psd/{key}" for key in topics.PSD_TOPICS}
+#: Every JSON channel, relative to the node's namespace like the node's own topics.
+JSON_CHANNELS: Final = (ACCEL_CHANNEL, *PSD_CHANNELS.values(), METRICS_CHANNEL, STATUS_CHANNEL)
+
+#: Stamp-time block of the display decimation [ns]: a min and a max per block.
+ENVELOPE_BLOCK_NS: Final = 20_000_000
+#: Least time between two ``dashboard/accel`` messages [ns].
+ACCEL_PERIOD_NS: Final = 100_000_000
+#: Least time between two ``dashboard/status`` messages without diagnostics [ns].
+STATUS_PERIOD_NS: Final = 1_000_000_000
+#: Diagnostics come at 1 Hz; this long without them, the node is reported gone [s].
+DIAGNOSTICS_STALE_S: Final = 3.0
+LEVEL_NAMES: Final[Mapping[int, str]] = {0: "OK", 1: "WARN", 2: "ERROR", 3: "STALE"}
+
+#: ISO 2631-1:1997 Annex C.2.3, approximate comfort reactions in public transport, by the
+#: vibration total value [m/s^2]; the ranges overlap on purpose (the standard's own table).
+COMFORT_SCALE: Final = (
+    (0.0, 0.315, "not uncomfortable"),
+    (0.315, 0.63, "a little uncomfortable"),
+    (0.5, 1.0, "fairly uncomfortable"),
+    (0.8, 1.6, "uncomfortable"),
+    (1.25, 2.5, "very uncomfortable"),
+    (2.0, math.inf, "extremely uncomfortable"),
+)
+
+
+def comfort_reaction(total_m_s2: float) -> str | None:
+    """The Annex C.2.3 reaction(s) whose range holds ``total_m_s2``: "fairly uncomfortable to
+    uncomfortable" where two overlap; None for NaN. An indicator for a neonate, not a verdict."""
+    if not math.isfinite(total_m_s2) or total_m_s2 < 0:
+        return None
+    names = [name for lo, hi, name in COMFORT_SCALE if lo <= total_m_s2 < hi]
+    return " to ".join(names)
+
+
+def unit_of(field_name: str) -> str:
+    """The unit a metric field's name carries (``vdv_m_s175`` -> ``m/s^1.75``)."""
+    for suffix, unit in (("_m_s2", "m/s^2"), ("_m_s175", "m/s^1.75"), ("_hz", "Hz"), ("_s", "s")):
+        if field_name.endswith(suffix):
+            return unit
+    return "1"
+
+
+def finite_or_none(value: float) -> float | None:
+    """JSON has no NaN: a number not known is null."""
+    return value if math.isfinite(value) else None
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """The patient's exposure above which the dashboard raises an alert (None: no alert)."""
+
+    a_w_m_s2: float | None = None
+    vdv_m_s175: float | None = None
+
+    def __post_init__(self) -> None:
+        for name, value in (("--alert-a-w", self.a_w_m_s2), ("--alert-vdv", self.vdv_m_s175)):
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise ParameterError(f"{name} must be a positive number, got {value}")
+
+
+class Envelope:
+    """Display decimation: the smallest and largest value of each block of stamp time, in order."""
+
+    def __init__(self, block_ns: int = ENVELOPE_BLOCK_NS) -> None:
+        self.block_ns = block_ns
+        self._block: int | None = None
+        self._lo: tuple[int, float] = (0, math.inf)
+        self._hi: tuple[int, float] = (0, -math.inf)
+        self.t_s: list[float] = []
+        self.values: list[float] = []
+
+    def push(self, stamp_ns: int, value: float) -> None:
+        if not math.isfinite(value):
+            return
+        block = stamp_ns // self.block_ns
+        if block != self._block:
+            self._finish()
+            self._block = block
+        if value < self._lo[1]:
+            self._lo = (stamp_ns, value)
+        if value > self._hi[1]:
+            self._hi = (stamp_ns, value)
+
+    def _finish(self) -> None:
+        if self._block is None:
+            return
+        points = sorted({self._lo, self._hi})
+        for stamp_ns, value in points:
+            self.t_s.append(stamp_ns / 1e9)
+            self.values.append(value)
+        self._block = None
+        self._lo, self._hi = (0, math.inf), (0, -math.inf)
+
+    def take(self) -> tuple[list[float], list[float]]:
+        """The finished blocks' points since the last take (the open block stays open)."""
+        out = self.t_s, self.values
+        self.t_s, self.values = [], []
+        return out
+
+
+@dataclass
+class _Rate:
+    """Messages per second of wall time over the last few seconds."""
+
+    window_s: float = 2.0
+    times: list[float] = field(default_factory=list)
+
+    def add(self, now_s: float) -> None:
+        self.times.append(now_s)
+        cut = now_s - self.window_s
+        if self.times[0] < cut:
+            self.times = [t for t in self.times if t >= cut]
+
+    def hz(self, now_s: float) -> float:
+        t = [x for x in self.times if x >= now_s - self.window_s]
+        return (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 and t[-1] > t[0] else 0.0
+
+
+Published = list[tuple[str, dict[str, Any]]]
+
+
+class DashboardState:
+    """The latest of every topic, turned into the JSON messages of :data:`JSON_CHANNELS`."""
+
+    def __init__(self, namespace: str = "", thresholds: Thresholds | None = None) -> None:
+        self.namespace = namespace
+        self.thresholds = thresholds or Thresholds()
+        self.diagnostic_name = topics.diagnostic_name(topics.join_namespace(namespace, topics.NODE_NAME).lstrip("/"))
+        ns = lambda name: topics.join_namespace(namespace, name)  # noqa: E731
+        self._accel = {ns(topics.PATIENT_ACCEL): "patient", ns(topics.NPTS_ACCEL): "npts"}
+        self._psd = {ns(topic): key for key, topic in topics.PSD_TOPICS.items()}
+        self._metrics_topic = ns(topics.VIBRATION_PATIENT)
+        self._imu_topic = ns(topics.IMU)
+        self.envelopes = {body: Envelope() for body in self._accel.values()}
+        self.metrics: dict[str, float] = {}
+        self.diag: dict[str, Any] | None = None
+        self.diag_wall_s: float | None = None
+        self.decode_errors: dict[str, str] = {}
+        self.started_s = time.time()
+        self._imu_rate = _Rate()
+        self._output_rate = _Rate()
+        self._next_accel_ns = 0
+        self._next_status_ns = 0
+
+    # --- in --------------------------------------------------------------------------------------
+
+    def on_message(self, topic: str, msgtype: str, raw: bytes, receive_ns: int) -> Published:
+        """The JSON messages ``raw`` (a message of ``topic``) gives now; [] for most."""
+        now_s = receive_ns / 1e9
+        try:
+            if topic in self._accel:
+                self._on_accel(self._accel[topic], raw, now_s)
+                return self._accel_due(receive_ns)
+            if topic == self._imu_topic:
+                self._imu_rate.add(now_s)
+                return []
+            if topic in self._psd:
+                return [self._on_psd(self._psd[topic], raw)]
+            if topic == self._metrics_topic:
+                return [self._on_metrics(raw)]
+            if topic == topics.DIAGNOSTICS:
+                return self._on_diagnostics(raw, receive_ns)
+        except (NptsRollError, AttributeError, ValueError, TypeError) as exc:
+            # A message that is no well-formed instance of its type is reported, never fatal.
+            self.decode_errors[topic] = f"{type(exc).__name__}: {exc}"
+        return []
+
+    def on_tick(self, now_ns: int) -> Published:
+        out = self._accel_due(now_ns)
+        if now_ns >= self._next_status_ns:
+            out.append((STATUS_CHANNEL, self.status(now_ns / 1e9)))
+            self._next_status_ns = now_ns + STATUS_PERIOD_NS
+        return out
+
+    def _on_accel(self, body: str, raw: bytes, now_s: float) -> None:
+        msg: Any = decode_message(raw, topics.ACCEL_TYPE)
+        stamp_ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+        self.envelopes[body].push(stamp_ns, float(msg.accel.linear.z))
+        if body == "patient":
+            self._output_rate.add(now_s)
+
+    def _accel_due(self, now_ns: int) -> Published:
+        if now_ns < self._next_accel_ns:
+            return []
+        self._next_accel_ns = now_ns + ACCEL_PERIOD_NS
+        series = {body: env.take() for body, env in self.envelopes.items()}
+        if not any(t for t, _ in series.values()):
+            return []
+        out: dict[str, Any] = {"units": "m/s^2", "quantity": "vertical acceleration (linear.z, up +)",
+                               "decimation": f"min and max per {ENVELOPE_BLOCK_NS / 1e6:g} ms of stamp time"}
+        for body, (t_s, values) in series.items():
+            out[body] = {"t_s": t_s, "z_m_s2": values}
+        return [(ACCEL_CHANNEL, out)]
+
+    def _on_psd(self, key: str, raw: bytes) -> tuple[str, dict[str, Any]]:
+        msg: Any = decode_message(raw, topics.PSD_TYPE)
+        dims = [(str(d.label), int(d.size), int(d.stride)) for d in msg.layout.dim]
+        psd = topics.decode_psd(dims, [float(v) for v in msg.data], int(msg.layout.data_offset))
+        return PSD_CHANNELS[key], {
+            "key": key,
+            "quantity": psd.quantity,
+            "units": psd.units,
+            "frequency_hz": list(psd.freq_hz),
+            "psd": [finite_or_none(p) for p in psd.psd],
+            "peak_hz": finite_or_none(psd.peak_hz()),
+            "df_hz": finite_or_none(psd.df_hz),
+        }
+
+    def _on_metrics(self, raw: bytes) -> tuple[str, dict[str, Any]]:
+        msg: Any = decode_message(raw, topics.METRICS_TYPE)
+        self.metrics = dict(zip((str(n) for n in msg.name), (float(v) for v in msg.position), strict=False))
+        return METRICS_CHANNEL, self.metrics_message(int(msg.header.stamp.sec) + int(msg.header.stamp.nanosec) / 1e9)
+
+    def _on_diagnostics(self, raw: bytes, receive_ns: int) -> Published:
+        msg: Any = decode_message(raw, topics.DIAGNOSTICS_TYPE)
+        mine = [s for s in msg.status if str(s.name) == self.diagnostic_name]
+        if not mine:
+            return []
+        status = mine[-1]
+        self.diag = {"level": int(status.level), "message": str(status.message),
+                     "values": {str(kv.key): str(kv.value) for kv in status.values}}
+        self.diag_wall_s = receive_ns / 1e9
+        self._next_status_ns = receive_ns + STATUS_PERIOD_NS
+        return [(STATUS_CHANNEL, self.status(receive_ns / 1e9))]
+
+    # --- out -------------------------------------------------------------------------------------
+
+    def metrics_message(self, stamp_s: float) -> dict[str, Any]:
+        m = self.metrics
+        out: dict[str, Any] = {"stamp_s": stamp_s}
+        units: dict[str, str] = {}
+        enums = topics.enum_codes()
+        for axis, weighting in topics.AXIS_WEIGHTING.items():
+            values: dict[str, Any] = {"weighting": weighting}
+            for field_name, kind, _ in topics.metric_fields():
+                value = m.get(topics.metric_name(axis, field_name), math.nan)
+                if kind == "enum":
+                    values[field_name] = topics.decode_enum(topics.metric_name(axis, field_name), value)
+                elif kind == "bool":
+                    values[field_name] = None if not math.isfinite(value) else bool(value)
+                else:
+                    values[field_name] = finite_or_none(value)
+                    units[field_name] = unit_of(field_name)
+            out[axis] = values
+        vertical = m.get("vertical.a_w_rms_m_s2", math.nan)
+        lateral = m.get("lateral.a_w_rms_m_s2", math.nan)
+        # ISO 2631-1 6.5: the vibration total value of the axes measured, k = 1 for both.
+        total = math.hypot(*(v for v in (vertical, lateral) if math.isfinite(v))) if math.isfinite(vertical) else math.nan
+        out["total_a_w_m_s2"] = finite_or_none(total)
+        out["comfort"] = comfort_reaction(total)
+        out["peak_hz"] = {key: finite_or_none(m.get(topics.peak_metric_name(key), math.nan)) for key in topics.PSD_TOPICS}
+        units["total_a_w_m_s2"] = "m/s^2"
+        out["units"] = units
+        out["enumerations"] = {name: list(codes) for name, codes in enums.items()}
+        return out
+
+    def alerts(self) -> list[str]:
+        """The patient's exposure above the user's thresholds, one line each."""
+        out = []
+        th = self.thresholds
+        for axis in topics.AXIS_WEIGHTING:
+            for value_name, limit, unit, label in (("a_w_rms_m_s2", th.a_w_m_s2, "m/s^2", "a_w"),
+                                                   ("vdv_m_s175", th.vdv_m_s175, "m/s^1.75", "VDV")):
+                value = self.metrics.get(topics.metric_name(axis, value_name), math.nan)
+                if limit is not None and math.isfinite(value) and value > limit:
+                    out.append(f"patient {axis} {label} {value:.3g} {unit} is above the alert threshold {limit:g} {unit}")
+        return out
+
+    def status(self, now_s: float) -> dict[str, Any]:
+        """Level, message, input rate, warnings and alerts as of ``now_s`` (wall clock [s])."""
+        warnings: list[str] = []
+        diag = self.diag
+        values: Mapping[str, str] = diag["values"] if diag else {}
+        age = None if self.diag_wall_s is None else max(0.0, now_s - self.diag_wall_s)
+        if diag is None:
+            if now_s - self.started_s > DIAGNOSTICS_STALE_S:
+                warnings.append(f"no diagnostics from {self.diagnostic_name}: is roll_node running"
+                                f"{' in ' + self.namespace if self.namespace.strip('/') else ''}?")
+        elif age is not None and age > DIAGNOSTICS_STALE_S:
+            warnings.append(f"no diagnostics from {self.diagnostic_name} for {age:.0f} s: has roll_node stopped?")
+        elif diag["level"] != 0:
+            warnings += [part for part in str(diag["message"]).split("; ") if part]
+        warnings += [f"{topic}: {reason}" for topic, reason in sorted(self.decode_errors.items())]
+        alerts = self.alerts()
+        level = diag["level"] if diag else None
+        return {
+            "node": self.diagnostic_name,
+            "level": level,
+            "level_name": LEVEL_NAMES.get(level, str(level)) if level is not None else "NO DATA",
+            "message": diag["message"] if diag else "",
+            "diagnostics_age_s": age,
+            "input_rate_hz": _float(values.get(topics.DIAG_INPUT_RATE)),
+            "tapped_imu_rate_hz": self._imu_rate.hz(now_s),
+            "output_rate_hz": self._output_rate.hz(now_s),
+            "received": _int(values.get(topics.DIAG_RECEIVED)),
+            "answered": _int(values.get(topics.DIAG_ANSWERED)),
+            "keeps_up": values.get(topics.DIAG_KEEPS_UP),
+            "values": dict(values),
+            "warnings": warnings,
+            "alerts": alerts,
+            "thresholds": {"a_w_m_s2": self.thresholds.a_w_m_s2, "vdv_m_s175": self.thresholds.vdv_m_s175},
+            "units": {"input_rate_hz": "Hz", "tapped_imu_rate_hz": "Hz", "output_rate_hz": "Hz",
+                      "diagnostics_age_s": "s"},
+        }
+
+
+def _float(text: str | None) -> float | None:
+    try:
+        return finite_or_none(float(text)) if text is not None else None
+    except ValueError:
+        return None
+
+
+def _int(text: str | None) -> int | None:
+    try:
+        return int(text) if text is not None else None
+    except ValueError:
+        return None
+
+
+def schema_of(channel: str) -> dict[str, Any]:
+    """A JSON schema (draft 2020-12) naming the fields of a dashboard channel, for Foxglove's
+    message path completion; the values are loose where they may be null."""
+    number = {"type": ["number", "null"]}
+    array = {"type": "array", "items": number}
+    if channel == ACCEL_CHANNEL:
+        series = {"type": "object", "properties": {"t_s": array, "z_m_s2": array}}
+        props: dict[str, Any] = {"units": {"type": "string"}, "patient": series, "npts": series}
+        title = "npts_roll.dashboard.Accel"
+    elif channel in PSD_CHANNELS.values():
+        props = {"key": {"type": "string"}, "quantity": {"type": "string"}, "units": {"type": "string"},
+                 "frequency_hz": array, "psd": array, "peak_hz": number, "df_hz": number}
+        title = "npts_roll.dashboard.Psd"
+    elif channel == METRICS_CHANNEL:
+        axis = {"type": "object", "properties": {f: number for f, kind, _ in topics.metric_fields() if kind == "float"}}
+        props = {"stamp_s": number, "vertical": axis, "lateral": axis, "total_a_w_m_s2": number,
+                 "comfort": {"type": ["string", "null"]}}
+        title = "npts_roll.dashboard.Metrics"
+    elif channel == STATUS_CHANNEL:
+        props = {"level": number, "level_name": {"type": "string"}, "message": {"type": "string"},
+                 "input_rate_hz": number, "warnings": {"type": "array", "items": {"type": "string"}},
+                 "alerts": {"type": "array", "items": {"type": "string"}}}
+        title = "npts_roll.dashboard.Status"
+    else:
+        raise ParameterError(f"no dashboard channel {channel!r}")
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": title, "type": "object",
+            "properties": props}
+
+
+def ros2msg_schema(msgtype: str) -> str:
+    """The ``ros2msg`` text of ``msgtype`` with its dependencies (``MSG:`` sections), as rosbag2
+    stores it in mcap files and Foxglove reads it (https://mcap.dev/spec/registry, "ros2msg")."""
+    from ..io.cdr import jazzy_typestore
+
+    text, _ = jazzy_typestore().generate_msgdef(msgtype, ros_version=2)
+    return text
+
+
+def channel_topics(namespace: str) -> Sequence[str]:
+    return [topics.join_namespace(namespace, c) for c in JSON_CHANNELS]

@@ -13,7 +13,7 @@ const RECONNECT_MS = 2000;
 
 const dash = {                   // debug and test view of the page's state
   connected: false, serverInfo: null, advertised: [], subscribed: {}, messages: {},
-  points: { strip: 0, psd: 0 }, metrics: null, status: null, serverStatus: [], errors: [],
+  points: { strip: 0, psd: 0 }, stripSpan_s: 0, metrics: null, status: null, serverStatus: [], errors: [],
 };
 window.__dashboard = dash;
 
@@ -25,6 +25,8 @@ const fmt = (v, digits = 3) => (v === null || v === undefined || !isFinite(v)) ?
 const COLORS = { patient: "#ff8a3d", npts: "#4da3ff", floor_vertical: "#a0a8b0", npts_vertical: "#4da3ff",
                  patient_vertical: "#ff8a3d", npts_roll: "#52c77a" };
 const AXIS = { stroke: "#c7d0da", grid: { stroke: "#2c3846", width: 1 }, ticks: { stroke: "#2c3846" } };
+// Log-axis tick labels: 0.01 .. 100 as they are, the rest as powers of ten (1e-5), never a rounded "0".
+const LOG_TICKS = (u, vals) => vals.map((v) => v === null ? "" : (v >= 0.01 && v <= 1000 ? String(+v.toPrecision(2)) : v.toExponential(0)));
 const strip = { patient: { t: [], z: [] }, npts: { t: [], z: [] } };
 const psd = {};                  // key -> latest dashboard/psd message
 let stripPlot = null, psdPlot = null, dirty = false;
@@ -38,17 +40,19 @@ function makeCharts() {
   const stripEl = $("strip"), psdEl = $("psd");
   stripPlot = new uPlot({
     ...chartSize(stripEl),
-    scales: { x: { time: true }, y: { auto: true } },
+    scales: { x: { time: false, range: [-STRIP_S, 0] }, y: { auto: true } },
+    legend: { live: false },
     series: [
-      {},
+      { label: "time [s]" },
       { label: "patient (m/s²)", stroke: COLORS.patient, width: 1.5, spanGaps: true },
       { label: "NPTS (m/s²)", stroke: COLORS.npts, width: 1.5, spanGaps: true },
     ],
-    axes: [{ ...AXIS }, { ...AXIS, label: "vertical acceleration [m/s²]", size: 70 }],
+    axes: [{ ...AXIS, label: "time [s] (0 = the latest sample)" }, { ...AXIS, label: "vertical acceleration [m/s²]", size: 70 }],
   }, [[], [], []], stripEl);
   psdPlot = new uPlot({
     ...chartSize(psdEl),
     scales: { x: { time: false, distr: 3 }, y: { distr: 3 }, r: { distr: 3 } },
+    legend: { live: false },
     series: [
       { label: "f [Hz]" },
       { label: "floor vertical", stroke: COLORS.floor_vertical, width: 1.5, spanGaps: true, scale: "y" },
@@ -57,9 +61,9 @@ function makeCharts() {
       { label: "NPTS roll (right axis)", stroke: COLORS.npts_roll, width: 1.5, dash: [6, 4], spanGaps: true, scale: "r" },
     ],
     axes: [
-      { ...AXIS, label: "frequency [Hz]" },
-      { ...AXIS, scale: "y", label: "PSD [(m/s²)²/Hz]", size: 80 },
-      { ...AXIS, scale: "r", side: 1, label: "roll PSD [(rad/s²)²/Hz]", size: 80, grid: { show: false } },
+      { ...AXIS, label: "frequency [Hz]", values: LOG_TICKS },
+      { ...AXIS, scale: "y", label: "PSD [(m/s²)²/Hz]", size: 80, values: LOG_TICKS },
+      { ...AXIS, scale: "r", side: 1, label: "roll PSD [(rad/s²)²/Hz]", size: 80, grid: { show: false }, values: LOG_TICKS },
     ],
   }, [[1, 2], [null, null], [null, null], [null, null], [null, null]], psdEl);
   window.addEventListener("resize", () => {
@@ -79,11 +83,15 @@ function positive(f, p) {          // a log axis has no room for 0 Hz or a zero 
 function redraw() {
   if (!dirty) return;
   dirty = false;
-  const tables = ["patient", "npts"].map((b) => [strip[b].t, strip[b].z]);
-  if (tables.some((t) => t[0].length)) {
-    const data = uPlot.join(tables.filter((t) => t[0].length ? true : (t[0].push(NaN), t[1].push(null), true)));
-    stripPlot.setData(data.map((col, i) => i === 0 ? col.map((x) => (isFinite(x) ? x : null)) : col));
+  const bodies = ["patient", "npts"].filter((b) => strip[b].t.length);
+  if (bodies.length) {
+    // Seconds before the newest sample: the right edge is now, whatever the stamps' epoch.
+    const newest = Math.max(...bodies.map((b) => strip[b].t[strip[b].t.length - 1]));
+    const tables = ["patient", "npts"].map((b) => strip[b].t.length ? [strip[b].t.map((t) => t - newest), strip[b].z]
+                                                                      : [[-STRIP_S], [null]]);
+    stripPlot.setData(uPlot.join(tables));
     dash.points.strip = strip.patient.t.length + strip.npts.t.length;
+    dash.stripSpan_s = Math.max(...bodies.map((b) => newest - strip[b].t[0]));
   }
   const keys = ["floor_vertical", "npts_vertical", "patient_vertical", "npts_roll"];
   const have = keys.filter((k) => psd[k]);
@@ -145,8 +153,11 @@ function onMetrics(m) {
   const zone = $("m-zone");
   zone.textContent = v.health_zone || "–";
   zone.className = "zone zone-" + (v.health_zone || "none");
+  const exposure_s = v.exposure_duration_s || 0;
+  const over = exposure_s < 120 ? `${exposure_s.toFixed(0)} s` : exposure_s < 7200 ? `${(exposure_s / 60).toFixed(1)} min`
+                                                                                    : `${(exposure_s / 3600).toFixed(1)} h`;
   $("m-hgcz").textContent = `caution zone ${fmt(v.hgcz_lower_m_s2)}–${fmt(v.hgcz_upper_m_s2)} m/s² for ` +
-    `${fmt((v.exposure_duration_s || 0) / 60, 2)} min (${v.health_method || "–"} method)` +
+    `${over} of exposure (${v.health_method || "–"} method)` +
     (v.band_limit_hz !== null && v.band_limit_hz < 80 ? ` · band-limited to ${fmt(v.band_limit_hz)} Hz` : "");
   $("m-total").textContent = fmt(m.total_a_w_m_s2);
   const on = (m.comfort || "").split(" to ");

@@ -1,0 +1,196 @@
+"""``npts-roll dashboard`` live: the node, a live replay of the bundled bag, the dashboard, and a
+browser and a Foxglove client looking at it.
+
+Three real processes on loopback DDS: ``roll_node`` (reliable IMU QoS, for a lossless replay),
+``npts-roll replay bags/arterial_small --topics /floor/imu`` at real time, and ``npts-roll
+dashboard``. The browser is Debian's Chromium driven by playwright (playwright's own browser
+download cannot work here). CI installs chromium (``.ci/run``), so a missing
+``/usr/bin/chromium`` fails the browser test; ``NPTS_ROLL_SKIP_BROWSER=1`` skips it on a machine
+that cannot have one. The screenshot is saved in the test's tmp dir and copied to
+``out/dashboard_screenshot.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import struct
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+from ros_harness import REPO, NodeProcess, node_command
+
+from npts_roll.io import topics
+from npts_roll.io.cdr import decode_message
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync", "--no-first-run", "--disable-quic"]
+#: Low enough that the bundled road's patient exposure crosses it: the alert banner must show.
+ALERT_A_W_M_S2 = 0.01
+READY = re.compile(r"page http://localhost:(\d+)/ ; Foxglove ws://localhost:(\d+)")
+
+
+@dataclass
+class Live:
+    namespace: str
+    dashboard: NodeProcess
+    port: int
+    foxglove_port: int
+
+
+def dashboard_command(namespace: str, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "npts_roll.cli.main", "dashboard", "--namespace", namespace, "--port", "0",
+            "--foxglove-port", "0", *extra]
+
+
+def ports(proc: NodeProcess) -> tuple[int, int]:
+    proc.wait_for("npts-roll dashboard: page")
+    match = next(m for line in proc.lines if (m := READY.search(line)))
+    return int(match[1]), int(match[2])
+
+
+@pytest.fixture(scope="module")
+def live() -> Iterator[Live]:
+    ns = f"/dash_{os.getpid()}"
+    procs: list[NodeProcess] = []
+    try:
+        node = NodeProcess(node_command(ns, "imu_qos_reliability:=reliable", "imu_qos_depth:=1000"))
+        procs.append(node)
+        dashboard = NodeProcess(dashboard_command(ns, "--alert-a-w", str(ALERT_A_W_M_S2)))
+        procs.append(dashboard)
+        node.wait_for("ready")
+        port, fox_port = ports(dashboard)
+        replay = NodeProcess([sys.executable, "-m", "npts_roll.cli.main", "replay", str(REPO / "bags" / "arterial_small"),
+                              "--topics", "/floor/imu", "--remap", f"/floor/imu:={ns}/floor/imu", "--no-progress",
+                              "--wait-subscribers", "60"])
+        procs.append(replay)
+        yield Live(ns, dashboard, port, fox_port)
+    finally:
+        for proc in reversed(procs):
+            proc.stop(signal.SIGTERM)
+
+
+def test_the_page_draws_the_live_node(live: Live, tmp_path: Path) -> None:
+    if not CHROMIUM.exists():
+        if os.environ.get("NPTS_ROLL_SKIP_BROWSER") == "1":
+            pytest.skip("NPTS_ROLL_SKIP_BROWSER=1 and no /usr/bin/chromium")
+        pytest.fail("no /usr/bin/chromium: `apt-get install chromium` (CI does), or NPTS_ROLL_SKIP_BROWSER=1")
+    from playwright.sync_api import sync_playwright
+
+    problems: list[str] = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 1000})
+            page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
+            page.on("console", lambda msg: problems.append(f"console {msg.type}: {msg.text}")
+                    if msg.type == "error" else None)
+            page.goto(f"http://127.0.0.1:{live.port}/", timeout=60_000)
+            # Data in both charts (points drawn, after decimation), metrics and a status, 15 s of strip.
+            page.wait_for_function(
+                """() => { const d = window.__dashboard;
+                           return d && d.stripSpan_s >= 15 && d.points.strip > 400 && d.points.psd > 100
+                             && d.metrics && d.metrics.vertical
+                             && d.metrics.vertical.a_w_rms_m_s2 > 0 && d.status && d.status.level !== null
+                             && d.status.alerts.length > 0; }""",
+                timeout=120_000, polling=500)
+            time.sleep(2.0)  # a few more redraws, then look
+            state: dict[str, Any] = page.evaluate("() => JSON.parse(JSON.stringify(window.__dashboard))")
+            text = {sel: page.inner_text(sel) for sel in ("#m-a_w", "#m-vdv", "#m-mtvv", "#m-crest", "#m-running_rms",
+                                                          "#s-input", "#level", "#m-zone", "#banner", "#psd-peaks")}
+            units = page.eval_on_selector_all(".tile .unit", "els => els.map(e => e.textContent)")
+            comfort_on = page.eval_on_selector_all("#comfort-scale li.on", "els => els.map(e => e.textContent)")
+            canvases = page.eval_on_selector_all("#strip canvas, #psd canvas", "els => els.length")
+            shot = tmp_path / "dashboard.png"
+            page.screenshot(path=str(shot), full_page=True)
+        finally:
+            browser.close()
+    out = REPO / "out" / "dashboard_screenshot.png"
+    out.parent.mkdir(exist_ok=True)
+    shutil.copyfile(shot, out)
+    print(f"\ndashboard screenshot: {shot} (copied to {out})")
+
+    assert problems == [], problems
+    assert state["errors"] == [], state["errors"]
+    assert state["connected"] is True
+    # Decimated for display: at most 2 points per 20 ms block of each body, over at most 20 s.
+    assert state["stripSpan_s"] <= 20.0 and state["points"]["strip"] <= 2 * 2 * 50 * 20 + 8
+    # Subscribed to every JSON channel of its namespace, and none of the 1 kHz raw topics.
+    assert set(state["subscribed"]) == {f"{live.namespace}/{c}" for c in (
+        "dashboard/accel", "dashboard/metrics", "dashboard/status", *(f"dashboard/psd/{k}" for k in topics.PSD_TOPICS))}
+    for sel in ("#m-a_w", "#m-vdv", "#m-mtvv", "#m-crest", "#m-running_rms"):
+        assert float(text[sel]) > 0, (sel, text[sel])
+    assert float(text["#m-a_w"]) == pytest.approx(state["metrics"]["vertical"]["a_w_rms_m_s2"], rel=1e-2)
+    assert {"m/s²", "m/s1.75", "Hz", "s"} <= set(units), units
+    assert float(text["#s-input"]) > 0
+    assert text["#level"] in ("OK", "WARN", "ERROR")
+    assert text["#m-zone"] in ("below", "caution", "above")
+    assert len(comfort_on) >= 1
+    assert f"above the alert threshold {ALERT_A_W_M_S2:g} m/s^2" in text["#banner"]
+    assert "Hz [(m/s^2)^2/Hz]" in text["#psd-peaks"] and "[(rad/s^2)^2/Hz]" in text["#psd-peaks"]
+    assert canvases == 2
+    assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_foxglove_client_gets_the_nodes_cdr_and_the_json_channels(live: Live) -> None:
+    from websockets.sync.client import connect
+
+    wanted = {f"{live.namespace}/patient/accel", f"{live.namespace}/dashboard/metrics", f"{live.namespace}/psd/npts_roll"}
+    got: dict[str, bytes] = {}
+    with connect(f"ws://127.0.0.1:{live.foxglove_port}", subprotocols=["foxglove.sdk.v1"],  # type: ignore[list-item]
+                 open_timeout=30) as ws:
+        advertised: dict[int, str] = {}
+        deadline = time.monotonic() + 90
+        while len(got) < len(wanted) and time.monotonic() < deadline:
+            frame = ws.recv(timeout=max(0.01, deadline - time.monotonic()))
+            if isinstance(frame, str):
+                msg = json.loads(frame)
+                if msg["op"] == "advertise":
+                    advertised.update({ch["id"]: ch["topic"] for ch in msg["channels"]})
+                    subs = [{"id": cid, "channelId": cid} for cid, topic in advertised.items() if topic in wanted]
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+            elif frame[:1] == b"\x01":
+                (sub_id,) = struct.unpack_from("<I", frame, 1)
+                got.setdefault(advertised[sub_id], frame[13:])
+    assert set(got) == wanted
+    accel: Any = decode_message(got[f"{live.namespace}/patient/accel"], topics.ACCEL_TYPE)
+    assert accel.header.frame_id == "patient"
+    assert accel.header.stamp.sec > 1_000_000_000  # the bag's stamps, not zero
+    psd: Any = decode_message(got[f"{live.namespace}/psd/npts_roll"], topics.PSD_TYPE)
+    assert psd.layout.dim[0].label == "rows: frequency_hz | npts_roll_psd [(rad/s^2)^2/Hz]"
+    metrics = json.loads(got[f"{live.namespace}/dashboard/metrics"])
+    assert metrics["vertical"]["weighting"] == "Wk" and metrics["lateral"]["weighting"] == "Wd"
+    assert metrics["units"]["a_w_rms_m_s2"] == "m/s^2"
+
+
+def test_the_dashboard_stops_on_sigint_with_one_line(live: Live) -> None:
+    code = live.dashboard.stop(signal.SIGINT)
+    assert code == 130, live.dashboard.output
+    assert "npts-roll dashboard: interrupted by SIGINT" in live.dashboard.output
+    assert "Traceback" not in live.dashboard.output
+
+
+def test_another_address_than_loopback_is_served_with_a_warning() -> None:
+    proc = NodeProcess(dashboard_command(f"/dash_host_{os.getpid()}", "--host", "0.0.0.0"))
+    try:
+        proc.wait_for("npts-roll dashboard: page")
+        assert "warning: serving on 0.0.0.0, not only this machine" in proc.output
+    finally:
+        assert proc.stop(signal.SIGTERM) == 143, proc.output
+
+
+def test_a_bad_threshold_is_one_line_and_exit_2() -> None:
+    import subprocess
+
+    done = subprocess.run(dashboard_command("/x", "--alert-vdv", "-1"), capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2
+    assert done.stderr.strip() == "npts-roll dashboard: error: --alert-vdv must be a positive number, got -1.0"

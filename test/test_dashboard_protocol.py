@@ -228,7 +228,10 @@ def test_subscribing_delivers_the_cdr_as_received_and_json_that_parses(dashboard
     [(_, psd_json)] = got["/amb_7/dashboard/psd/patient_vertical"]
     psd = json.loads(psd_json)
     assert psd == {"key": "patient_vertical", "quantity": "patient_vertical_psd", "units": "(m/s^2)^2/Hz",
-                   "frequency_hz": [0.0, 1.0, 2.0, 3.0], "psd": [1e-3, 2e-3, 5e-2, 1e-3], "peak_hz": 2.0, "df_hz": 1.0}
+                   "frequency_hz": [0.0, 1.0, 2.0, 3.0], "psd": [1e-3, 2e-3, 5e-2, 1e-3], "peak_hz": 2.0, "df_hz": 1.0,
+                   # No log of 0 Hz: null.
+                   "log10_frequency_hz": [None, 0.0, pytest.approx(0.30103, abs=1e-5), pytest.approx(0.47712, abs=1e-5)],
+                   "log10_psd": [-3.0, pytest.approx(-2.69897, abs=1e-5), pytest.approx(-1.30103, abs=1e-5), -3.0]}
 
     [(_, metrics_json)] = got["/amb_7/dashboard/metrics"]
     metrics = json.loads(metrics_json)

@@ -10,10 +10,16 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import signal
 import subprocess
 import sys
 import sysconfig
+import threading
+import time
+import urllib.request
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -45,10 +51,25 @@ def test_the_wheel_carries_every_module_and_data_file(wheel: Path) -> None:
     assert "share/ament_index/resource_index/packages/npts_roll" in data
     assert "share/npts_roll/package.xml" in data
     assert "share/npts_roll/config/npts_roll.yaml" in data
+    assert "share/npts_roll/config/foxglove_layout.json" in data
+    # The dashboard's page is package data, every file of it.
+    static = {p.relative_to(REPO).as_posix() for p in (REPO / "npts_roll" / "dashboard" / "static").iterdir()}
+    assert {"npts_roll/dashboard/static/index.html", "npts_roll/dashboard/static/uPlot.LICENSE.txt"} <= static
+    assert static <= names, sorted(static - names)
 
 
-def test_the_wheel_installs_into_a_fresh_venv_and_runs(wheel: Path, tmp_path: Path) -> None:
-    venv = tmp_path / "venv"
+@dataclass(frozen=True)
+class Installed:
+    venv: Path
+    purelib: Path
+    env: dict[str, str]
+    work: Path
+
+
+@pytest.fixture(scope="module")
+def installed(wheel: Path, tmp_path_factory: pytest.TempPathFactory) -> Installed:
+    """The wheel installed (not editable) into a fresh venv, and a working directory outside the checkout."""
+    venv = tmp_path_factory.mktemp("venv") / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
     py = venv / "bin" / "python"
     purelib = Path(subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
@@ -63,8 +84,13 @@ def test_the_wheel_installs_into_a_fresh_venv_and_runs(wheel: Path, tmp_path: Pa
         [sys.executable, "-m", "pip", "--python", str(py), "install", "--no-deps", "--no-index", str(wheel)],
         check=True, capture_output=True, text=True, timeout=300, env=env,
     )
-    work = tmp_path / "elsewhere"
-    work.mkdir()
+    work = tmp_path_factory.mktemp("elsewhere")
+    return Installed(venv, purelib, env, work)
+
+
+def test_the_wheel_installs_into_a_fresh_venv_and_runs(installed: Installed, tmp_path: Path) -> None:
+    venv, purelib, env, work = installed.venv, installed.purelib, installed.env, installed.work
+    py = venv / "bin" / "python"
     where = subprocess.run([str(py), "-c", "import npts_roll, json; print(json.dumps(npts_roll.__file__))"],
                            check=True, capture_output=True, text=True, cwd=work, env=env)
     assert Path(json.loads(where.stdout)).is_relative_to(purelib), where.stdout
@@ -84,3 +110,31 @@ def test_the_wheel_installs_into_a_fresh_venv_and_runs(wheel: Path, tmp_path: Pa
     assert (venv / "share" / "npts_roll" / "config" / "npts_roll.yaml").is_file()
     assert (venv / "share" / "ament_index" / "resource_index" / "packages" / "npts_roll").is_file()
     assert (venv / "bin" / "roll_node").is_file() or (venv / "lib" / "npts_roll" / "roll_node").is_file()
+
+
+def test_the_installed_dashboard_serves_its_page(installed: Installed) -> None:
+    # Its static files come from the installed package (importlib.resources), not from a checkout.
+    cli = installed.venv / "bin" / "npts-roll"
+    proc = subprocess.Popen([str(cli), "dashboard", "--namespace", f"/wheel_{os.getpid()}", "--port", "0",
+                             "--foxglove-port", "0"], cwd=installed.work, env=installed.env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True)  # type: ignore[union-attr]
+    reader.start()
+    try:
+        deadline = time.monotonic() + 120
+        match = None
+        while match is None and time.monotonic() < deadline and proc.poll() is None:
+            match = next((m for line in list(lines) if (m := re.search(r"page http://localhost:(\d+)/", line))), None)
+            time.sleep(0.1)
+        assert match is not None, "".join(lines)
+        with urllib.request.urlopen(f"http://127.0.0.1:{match[1]}/", timeout=30) as page:
+            assert page.read() == (REPO / "npts_roll" / "dashboard" / "static" / "index.html").read_bytes()
+        with urllib.request.urlopen(f"http://127.0.0.1:{match[1]}/uPlot.iife.min.js", timeout=30) as lib:
+            assert lib.read().startswith(b"/*! https://github.com/leeoniya/uPlot")
+    finally:
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(timeout=60)
+        reader.join(timeout=5)
+    assert code == 130, "".join(lines)
+    assert (installed.venv / "share" / "npts_roll" / "config" / "foxglove_layout.json").is_file()

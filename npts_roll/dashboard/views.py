@@ -13,7 +13,8 @@ Messages (every number has its unit in its name or in ``units``; NaN is sent as 
   (``linear.z``, up +, m/s^2) since the last message, decimated for display to the smallest and
   largest value of each 20 ms of stamp time (two points per block, in time order), so a 1 kHz
   signal is drawn as its true envelope with 100 points a second instead of 1000;
-* ``dashboard/psd/<key>`` per spectrum: ``frequency_hz``, ``psd``, ``units``, ``peak_hz``;
+* ``dashboard/psd/<key>`` per spectrum: ``frequency_hz``, ``psd``, ``units``, ``peak_hz``, and
+  ``log10_frequency_hz``, ``log10_psd`` for plot panels that have no log axes;
 * ``dashboard/metrics``: the patient's ISO 2631-1 metrics per axis, the health guidance caution
   zone and the comfort reaction of the vibration total value;
 * ``dashboard/status`` on each diagnostics message of the node and at least once a second: level,
@@ -242,6 +243,9 @@ class DashboardState:
             "psd": [finite_or_none(p) for p in psd.psd],
             "peak_hz": finite_or_none(psd.peak_hz()),
             "df_hz": finite_or_none(psd.df_hz),
+            # For plot panels without log axes (Foxglove's Plot): the paper's Fig. 5 as log10-log10.
+            "log10_frequency_hz": [_log10(f) for f in psd.freq_hz],
+            "log10_psd": [_log10(p) for p in psd.psd],
         }
 
     def _on_metrics(self, raw: bytes) -> tuple[str, dict[str, Any]]:
@@ -342,6 +346,10 @@ class DashboardState:
         }
 
 
+def _log10(value: float) -> float | None:
+    return math.log10(value) if value > 0 and math.isfinite(value) else None
+
+
 def _float(text: str | None) -> float | None:
     try:
         return finite_or_none(float(text)) if text is not None else None
@@ -367,7 +375,8 @@ def schema_of(channel: str) -> dict[str, Any]:
         title = "npts_roll.dashboard.Accel"
     elif channel in PSD_CHANNELS.values():
         props = {"key": {"type": "string"}, "quantity": {"type": "string"}, "units": {"type": "string"},
-                 "frequency_hz": array, "psd": array, "peak_hz": number, "df_hz": number}
+                 "frequency_hz": array, "psd": array, "peak_hz": number, "df_hz": number,
+                 "log10_frequency_hz": array, "log10_psd": array}
         title = "npts_roll.dashboard.Psd"
     elif channel == METRICS_CHANNEL:
         axis = {"type": "object", "properties": {f: number for f, kind, _ in topics.metric_fields() if kind == "float"}}

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from ros_harness import REPO, NodeProcess, node_command
+from ros_harness import REPO, Harness, NodeProcess, node_command
 
 from npts_roll.io import topics
 from npts_roll.io.cdr import decode_message
@@ -141,10 +141,20 @@ def test_the_page_draws_the_live_node(live: Live, tmp_path: Path) -> None:
     assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_a_foxglove_client_gets_the_nodes_cdr_and_the_json_channels(live: Live) -> None:
+def test_a_foxglove_client_gets_the_nodes_cdr_and_the_json_channels(live: Live, harness: Harness) -> None:
     from websockets.sync.client import connect
 
-    wanted = {f"{live.namespace}/patient/accel", f"{live.namespace}/dashboard/metrics", f"{live.namespace}/psd/npts_roll"}
+    def subscribers(topic: str) -> int:
+        return int(harness.node.count_subscribers(f"{live.namespace}/{topic}"))
+
+    # Before any client wants npts/state, the dashboard does not subscribe to it (nor does anyone).
+    harness.spin_until(lambda: subscribers("patient/accel") >= 1, 60, "the dashboard's subscriptions")
+    assert subscribers("npts/state") == 0
+
+    ns = live.namespace
+    # npts/state and floor/imu are subscribed on demand: only once a client wants them.
+    wanted = {f"{ns}/patient/accel", f"{ns}/dashboard/metrics", f"{ns}/psd/npts_roll", f"{ns}/npts/state",
+              f"{ns}/floor/imu"}
     got: dict[str, bytes] = {}
     with connect(f"ws://127.0.0.1:{live.foxglove_port}", subprotocols=["foxglove.sdk.v1"],  # type: ignore[list-item]
                  open_timeout=30) as ws:
@@ -161,12 +171,19 @@ def test_a_foxglove_client_gets_the_nodes_cdr_and_the_json_channels(live: Live) 
             elif frame[:1] == b"\x01":
                 (sub_id,) = struct.unpack_from("<I", frame, 1)
                 got.setdefault(advertised[sub_id], frame[13:])
+        harness.spin_until(lambda: subscribers("npts/state") == 1, 30, "one subscriber of npts/state, the dashboard")
     assert set(got) == wanted
+    # The client gone, so is the dashboard's subscription.
+    harness.spin_until(lambda: subscribers("npts/state") == 0, 30, "the dashboard to drop npts/state")
     accel: Any = decode_message(got[f"{live.namespace}/patient/accel"], topics.ACCEL_TYPE)
     assert accel.header.frame_id == "patient"
     assert accel.header.stamp.sec > 1_000_000_000  # the bag's stamps, not zero
     psd: Any = decode_message(got[f"{live.namespace}/psd/npts_roll"], topics.PSD_TYPE)
     assert psd.layout.dim[0].label == "rows: frequency_hz | npts_roll_psd [(rad/s^2)^2/Hz]"
+    state: Any = decode_message(got[f"{ns}/npts/state"], topics.JOINT_STATE_TYPE)
+    assert list(state.name) == ["q1", "q2", "q3"] and len(state.position) == 3
+    imu: Any = decode_message(got[f"{ns}/floor/imu"], topics.IMU_TYPE)
+    assert abs(imu.linear_acceleration.z) > 5.0  # specific force: gravity on the floor IMU's up axis
     metrics = json.loads(got[f"{live.namespace}/dashboard/metrics"])
     assert metrics["vertical"]["weighting"] == "Wk" and metrics["lateral"]["weighting"] == "Wd"
     assert metrics["units"]["a_w_rms_m_s2"] == "m/s^2"

@@ -62,9 +62,9 @@ def run_dashboard(args: argparse.Namespace) -> int:
 
         def ready() -> None:
             print(f"npts-roll dashboard: page http://{shown}:{dashboard.port}/ ; Foxglove ws://{shown}:"
-                  f"{dashboard.foxglove_port} ; {len(dashboard.raw_topics())} topics of "
-                  f"{args.namespace or '/'} subscribed", flush=True)
+                  f"{dashboard.foxglove_port} ; the {len(dashboard.raw_topics())} topics of "
+                  f"{args.namespace or '/'}", flush=True)
 
         spin_tap(tapped_topics(args.namespace), dashboard.on_message, on_tick=dashboard.on_tick, on_ready=ready,
-                 ros_args=args.ros_args)
+                 wanted=dashboard.wanted_topics, ros_args=args.ros_args)
     return 0

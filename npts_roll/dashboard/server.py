@@ -151,6 +151,10 @@ class Dashboard:
     def raw_topics(self) -> Sequence[str]:
         return list(self._raw)
 
+    def wanted_topics(self) -> set[str]:
+        """The raw topics some client is subscribed to now."""
+        return {name for name, channel in self._raw.items() if channel.has_sinks()}
+
     # --- data ------------------------------------------------------------------------------------
 
     def on_message(self, topic: str, msgtype: str, raw: bytes, receive_ns: int) -> None:

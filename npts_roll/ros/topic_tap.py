@@ -14,6 +14,11 @@ transient local, so a dashboard started after the node gets the current spectra 
 a reliable reader makes the node's writer keep and resend samples for it, and a slow dashboard
 must not cost the node anything.
 
+On demand. ``floor/imu`` (the sensor's rate) and ``npts/state`` are not drawn by the page; they
+are subscribed only while a client wants them (``wanted``, looked at twice a second), so that
+with no Foxglove client on them the dashboard takes half the messages and the node publishes
+no ``npts/state`` for it (the node publishes a per-sample topic only while it has a subscriber).
+
 Taking the messages. At 1 kHz the four per-sample topics bring 4000 messages a second; rclpy's
 executors rebuild a wait set of every entity for each one they take (0.6 ms of a core per message
 measured for the node, :mod:`npts_roll.ros.imu_path`). :func:`spin_tap` waits on one wait set of
@@ -24,11 +29,10 @@ on another rclpy it spins an executor over the raw callbacks instead (the same m
 
 from __future__ import annotations
 
-import contextlib
 import importlib
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Sequence, Set
 from dataclasses import dataclass
 from typing import Any
 
@@ -47,6 +51,13 @@ OnMessage = Callable[[str, str, bytes, int], None]
 WAIT_NS = 100_000_000
 #: Most queued messages taken from one subscription per wake (the others get their turn).
 TAKE_MAX = 256
+#: How often the on-demand subscriptions are brought in line with what is wanted [ns].
+DEMAND_PERIOD_NS = 500_000_000
+#: After a wake that took messages, the loop lets more queue up for this long [s]: 4 kHz of
+#: per-sample messages are then taken in about 100 wakes a second instead of 4000 (each wake
+#: rebuilds the wait set and looks at every subscription), for at most 10 ms more delay on a
+#: display. The per-sample queues (depth 100 at 1 kHz) hold ten times that.
+BATCH_S = 0.01
 
 
 @dataclass(frozen=True)
@@ -56,6 +67,7 @@ class TappedTopic:
     name: str  # fully qualified
     msgtype: str  # "pkg/msg/Name"
     qos: topics.QosSpec
+    on_demand: bool = False  # subscribed only while wanted
 
 
 def tapped_topics(namespace: str, *, output_qos: topics.QosSpec = topics.OUTPUT_QOS) -> list[TappedTopic]:
@@ -71,7 +83,8 @@ def tapped_topics(namespace: str, *, output_qos: topics.QosSpec = topics.OUTPUT_
         topics.DIAGNOSTICS: topics.DIAGNOSTICS_QOS,
         **{topic: low for topic in topics.PSD_TOPICS.values()},
     }
-    return [TappedTopic(topics.join_namespace(namespace, topic), msgtype, qos[topic])
+    on_demand = {topics.IMU, topics.NPTS_STATE}
+    return [TappedTopic(topics.join_namespace(namespace, topic), msgtype, qos[topic], topic in on_demand)
             for topic, msgtype in topics.TYPES.items()]
 
 
@@ -91,17 +104,33 @@ def _qos(spec: topics.QosSpec) -> QoSProfile:
 
 
 class TopicTap(Node):
-    """A node with one raw subscription per tapped topic; ``on_message`` gets every message."""
+    """A node with one raw subscription per tapped topic; ``on_message`` gets every message.
+
+    Every subscription is created and destroyed by the thread that takes its messages, so none
+    is destroyed under a wait.
+    """
 
     def __init__(self, tapped: Sequence[TappedTopic], on_message: OnMessage, **kwargs: Any) -> None:
         super().__init__(f"npts_roll_dashboard_{os.getpid()}", **kwargs)
         self.tapped = list(tapped)
         self.on_message = on_message
-        self.subscriptions_by_topic: list[tuple[TappedTopic, Any, Any]] = []
+        self.active: dict[str, tuple[TappedTopic, Any, Any]] = {}
+        self.set_wanted(set())
+
+    def set_wanted(self, wanted: Set[str]) -> bool:
+        """Subscribe to every topic that is not on demand and to the wanted ones; True if that changed."""
+        changed = False
         for t in self.tapped:
-            cls = _message_class(t.msgtype)
-            sub = self.create_subscription(cls, t.name, self._callback(t), _qos(t.qos), raw=True)
-            self.subscriptions_by_topic.append((t, cls, sub))
+            want = not t.on_demand or t.name in wanted
+            if want and t.name not in self.active:
+                cls = _message_class(t.msgtype)
+                self.active[t.name] = (t, cls, self.create_subscription(cls, t.name, self._callback(t), _qos(t.qos),
+                                                                        raw=True))
+                changed = True
+            elif not want and t.name in self.active:
+                self.destroy_subscription(self.active.pop(t.name)[2])
+                changed = True
+        return changed
 
     def _callback(self, t: TappedTopic) -> Callable[[bytes], None]:
         def deliver(raw: bytes) -> None:
@@ -110,29 +139,38 @@ class TopicTap(Node):
         return deliver
 
 
-def _spin_wait_set(node: TopicTap, context: Any, keep_going: Callable[[], bool], on_tick: Callable[[int], None]) -> None:
+def _spin_wait_set(node: TopicTap, context: Any, keep_going: Callable[[], bool], on_tick: Callable[[int], None],
+                   wanted: Callable[[], Set[str]]) -> None:
     """Wait on every subscription at once and take what is queued, raw (see the module docstring)."""
     from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
-    subs = node.subscriptions_by_topic
-    with contextlib.ExitStack() as held:  # in use: not destroyed under the loop
-        held.enter_context(context.handle)
-        for _, _, sub in subs:
-            held.enter_context(sub.handle)
-        wait_set = _rclpy.WaitSet(len(subs), 0, 0, 0, 0, 0, context.handle)
-        takes = [(t, cls, sub.handle.take_message) for t, cls, sub in subs]
-        while context.ok() and keep_going():
-            wait_set.clear_entities()
-            for _, _, sub in subs:
-                wait_set.add_subscription(sub.handle)
-            wait_set.wait(WAIT_NS)
-            for t, cls, take in takes:
-                for _ in range(TAKE_MAX):
-                    taken = take(cls, True)
-                    if taken is None:
-                        break
-                    node.on_message(t.name, t.msgtype, taken[0], time.time_ns())
-            on_tick(time.time_ns())
+    wait_set: Any = None
+    takes: list[tuple[TappedTopic, Any, Any]] = []
+    next_demand_ns = 0
+    while context.ok() and keep_going():
+        now_ns = time.monotonic_ns()
+        if now_ns >= next_demand_ns:
+            next_demand_ns = now_ns + DEMAND_PERIOD_NS
+            if node.set_wanted(wanted()) or wait_set is None:
+                subs = [sub for _, _, sub in node.active.values()]
+                wait_set = _rclpy.WaitSet(len(subs), 0, 0, 0, 0, 0, context.handle)
+                takes = [(t, cls, sub) for t, cls, sub in node.active.values()]
+        wait_set.clear_entities()
+        for _, _, sub in takes:
+            wait_set.add_subscription(sub.handle)
+        wait_set.wait(WAIT_NS)
+        n_taken = 0
+        for t, cls, sub in takes:
+            take = sub.handle.take_message
+            for _ in range(TAKE_MAX):
+                taken = take(cls, True)
+                if taken is None:
+                    break
+                n_taken += 1
+                node.on_message(t.name, t.msgtype, taken[0], time.time_ns())
+        on_tick(time.time_ns())
+        if n_taken:
+            time.sleep(BATCH_S)
 
 
 def spin_tap(
@@ -142,13 +180,15 @@ def spin_tap(
     on_tick: Callable[[int], None] = lambda now_ns: None,
     on_ready: Callable[[], None] = lambda: None,
     keep_going: Callable[[], bool] = lambda: True,
+    wanted: Callable[[], Set[str]] = frozenset,
     ros_args: Sequence[str] = (),
 ) -> str:
     """Subscribe to ``tapped`` and deliver messages until ``keep_going`` says no or an interrupt.
 
     ``on_tick`` is called at least every 0.1 s with the wall clock [ns], from the same thread as
-    ``on_message``. rclpy's signal handlers are not installed: SIGINT and SIGTERM reach the caller
-    as its own exceptions (the command line's), and the node is destroyed on the way out.
+    ``on_message``; ``wanted`` names the on-demand topics some client wants now. rclpy's signal
+    handlers are not installed: SIGINT and SIGTERM reach the caller as its own exceptions (the
+    command line's), and the node is destroyed on the way out.
     Returns how messages were taken ("wait set" or the reason for the executor fallback).
     """
     context = rclpy.Context()
@@ -160,14 +200,18 @@ def spin_tap(
         node = TopicTap(tapped, on_message, context=context)
         on_ready()
         if not problem:
-            _spin_wait_set(node, context, keep_going, on_tick)
+            _spin_wait_set(node, context, keep_going, on_tick, wanted)
             return "wait set"
         node.get_logger().warning(f"taking messages through an executor: {problem}")
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
+        next_demand_ns = 0
         while context.ok() and keep_going():
             executor.spin_once(timeout_sec=WAIT_NS / 1e9)
             on_tick(time.time_ns())
+            if (now_ns := time.monotonic_ns()) >= next_demand_ns:
+                next_demand_ns = now_ns + DEMAND_PERIOD_NS
+                node.set_wanted(wanted())
         return problem
     except ExternalShutdownException:
         return problem or "wait set"

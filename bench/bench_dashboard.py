@@ -11,8 +11,10 @@ scenarios measured in the same run, interleaved over ``--rounds``:
   than a browser tab takes (the page subscribes to the JSON channels only);
 * ``dashboard+5 pages`` (``--pages``): 5 tabs of the built-in page in one headless Chromium.
 
-Printed side by side: node p50/p99 latency, drops, node CPU, the dashboard process's CPU, the
-clients' CPU and how many messages each client received, and the ratios to the baseline.
+Printed side by side: node p50/p99 latency, drops (sent by the publisher, not received here),
+the node's own count of what it received and dropped, node CPU, the dashboard process's CPU, the
+clients' CPU (with their child processes: Chromium's renderers) and how many messages each
+client received, and the ratios to the baseline.
 CPU is utime + stime from /proc/<pid>/stat over the publishing window, in % of one core.
 
     .venv/bin/python bench/bench_dashboard.py                  # 10 s per scenario, 2 rounds
@@ -228,11 +230,12 @@ def main() -> int:
 
     print()
     print(f"{'scenario':<18} {'sent':>6} {'drops':>6} {'p50_us':>7} {'p99_us':>7} {'node_cpu%':>9} {'dash_cpu%':>9} "
-          f"{'clients_cpu%':>12} {'lag_drop':>8} {'mw_drop':>7}  messages per client")
+          f"{'clients_cpu%':>12} {'node_recv':>9} {'lag_drop':>8} {'mw_drop':>7}  messages per client")
     for row in rows:
         print(f"{row.scenario:<18} {row.sent:>6} {row.sent - row.received:>6} {row.p50_us:>7.0f} {row.p99_us:>7.0f} "
               f"{row.node_cpu_pct:>9.1f} {row.dashboard_cpu_pct:>9.1f} {row.clients_cpu_pct:>12.1f} "
-              f"{row.diag.get('dropped.lag', '-'):>8} {row.diag.get('dropped.middleware', '-'):>7}  "
+              f"{row.diag.get('received', '-'):>9} {row.diag.get('dropped.lag', '-'):>8} "
+              f"{row.diag.get('dropped.middleware', '-'):>7}  "
               f"{' '.join(map(str, row.client_messages)) or '-'}")
     print()
     med = {s: [r for r in rows if r.scenario == s] for s in scenarios}

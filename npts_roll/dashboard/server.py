@@ -57,7 +57,7 @@ def check_port_free(host: str, port: int, what: str) -> None:
     if port == 0:
         return
     try:
-        with socket.create_server((host, port), reuse_port=False):
+        with socket.create_server((host, port), family=socket.AF_INET6 if ":" in host else socket.AF_INET):
             pass
     except OSError as exc:
         raise OutputError(f"{what} {port} on {host}: {exc.strerror or exc}; pick another") from None

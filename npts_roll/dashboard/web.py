@@ -10,6 +10,7 @@ channels to subscribe to; the page connects to that port on the host it was load
 from __future__ import annotations
 
 import json
+import socket
 import threading
 from collections.abc import Callable, Mapping
 from http import HTTPStatus
@@ -94,8 +95,11 @@ class StaticServer:
             def log_message(self, format: str, *args: Any) -> None:
                 pass  # a tablet reloading the page is not news
 
+        class Server(ThreadingHTTPServer):
+            address_family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
+
         try:
-            self._httpd = ThreadingHTTPServer((self.host, self._port), Handler)
+            self._httpd = Server((self.host, self._port), Handler)
         except OSError as exc:
             raise OutputError(f"--port {self._port} on {self.host}: {exc.strerror or exc}; pick another") from None
         self._httpd.daemon_threads = True

@@ -201,6 +201,10 @@ def test_another_address_than_loopback_is_served_with_a_warning() -> None:
     try:
         proc.wait_for("npts-roll dashboard: page")
         assert "warning: serving on 0.0.0.0, not only this machine" in proc.output
+        # Every thread (the servers', the middleware's) at nice 10: the node gets the CPU first.
+        nice = {int(stat.read_text().rsplit(")", 1)[1].split()[16]) for stat in
+                Path(f"/proc/{proc.proc.pid}/task").glob("*/stat")}
+        assert nice == {os.getpriority(os.PRIO_PROCESS, 0) + 10}, nice
     finally:
         assert proc.stop(signal.SIGTERM) == 143, proc.output
 

@@ -1,8 +1,10 @@
 """``npts-roll dashboard``: the node's topics on a Foxglove WebSocket server and a live web page.
 
 Wires the ROS side (:mod:`npts_roll.ros.topic_tap`, raw subscriptions) to the servers
-(:mod:`npts_roll.dashboard.server`). Both servers bind 127.0.0.1 unless ``--host`` says
-otherwise; another address prints a warning, since neither server asks who is connecting.
+(:mod:`npts_roll.dashboard.server`). The process runs at a lower priority (``--nice``, 10 by
+default): on a machine it shares with the node, a display must not take the node's CPU. Both
+servers bind 127.0.0.1 unless ``--host`` says otherwise; another address prints a warning, since
+neither server asks who is connecting.
 SIGINT and SIGTERM stop the servers and the subscriptions and exit 130 / 143 (the command line's
 own handling, ``npts_roll.cli.main``).
 """
@@ -10,8 +12,11 @@ own handling, ``npts_roll.cli.main``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
+import os
 import sys
+from pathlib import Path
 
 from ..core.errors import ParameterError
 from ..dashboard.server import Dashboard, is_loopback
@@ -28,6 +33,23 @@ def _port(text: str) -> int:
     return value
 
 
+def _lower_priority(n: int) -> None:
+    """Nice every thread of this process by ``n``, before the servers and the middleware start.
+
+    Linux keeps a nice value per thread: ``os.nice`` changes the calling thread's, new threads
+    inherit their creator's, and threads started at import (a BLAS pool) keep their own, so each
+    is set by its id (sched(7), "The nice value"; setpriority(2) with PRIO_PROCESS and a thread id).
+    """
+    tasks = Path("/proc/self/task")
+    if not tasks.is_dir():
+        os.nice(n)
+        return
+    for task in tasks.iterdir():
+        tid = int(task.name)
+        with contextlib.suppress(OSError):  # a thread that ended meanwhile
+            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + n))
+
+
 def add_dashboard_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--namespace", default="", help="namespace the node runs in (its -r __ns:=...)")
     parser.add_argument("--host", default="127.0.0.1",
@@ -40,6 +62,9 @@ def add_dashboard_arguments(parser: argparse.ArgumentParser) -> None:
                         help="alert when the patient's frequency-weighted r.m.s. a_w (either axis) exceeds M_S2 [m/s^2]")
     parser.add_argument("--alert-vdv", type=float, default=None, metavar="M_S175",
                         help="alert when the patient's vibration dose value (either axis) exceeds M_S175 [m/s^1.75]")
+    parser.add_argument("--nice", type=int, default=10, metavar="N",
+                        help="lower this process's scheduling priority by N (default 10; 0 keeps it), so that on "
+                        "the node's machine the node gets the CPU first")
     parser.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
                         help="everything after it goes to rclpy")
 
@@ -50,6 +75,10 @@ def run_dashboard(args: argparse.Namespace) -> int:
         if value is not None and not (math.isfinite(value) and value > 0):
             raise ParameterError(f"--{name.replace('_', '-')} must be a positive number, got {value}")
     thresholds = Thresholds(a_w_m_s2=args.alert_a_w, vdv_m_s175=args.alert_vdv)
+    if not 0 <= args.nice <= 19:
+        raise ParameterError(f"--nice must be within 0..19, got {args.nice}")
+    if args.nice:
+        _lower_priority(args.nice)
     if not is_loopback(args.host):
         print(f"npts-roll dashboard: warning: serving on {args.host}, not only this machine: anyone who can reach "
               f"it sees the patient's data (there is no authentication)", file=sys.stderr, flush=True)

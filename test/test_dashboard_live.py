@@ -112,12 +112,20 @@ def test_the_page_draws_the_live_node(live: Live, tmp_path: Path) -> None:
             canvases = page.eval_on_selector_all("#strip canvas, #psd canvas", "els => els.length")
             shot = tmp_path / "dashboard.png"
             page.screenshot(path=str(shot), full_page=True)
+            # A tablet upright: one column, charts resized, nothing wider than the screen.
+            page.set_viewport_size({"width": 820, "height": 1180})
+            time.sleep(1.0)
+            overflow = page.evaluate("() => document.documentElement.scrollWidth - window.innerWidth")
+            chart_width = page.evaluate("() => document.querySelector('#psd canvas').getBoundingClientRect().width")
+            tablet = tmp_path / "dashboard_tablet.png"
+            page.screenshot(path=str(tablet), full_page=True)
         finally:
             browser.close()
     out = REPO / "out" / "dashboard_screenshot.png"
     out.parent.mkdir(exist_ok=True)
     shutil.copyfile(shot, out)
-    print(f"\ndashboard screenshot: {shot} (copied to {out})")
+    shutil.copyfile(tablet, out.with_name("dashboard_screenshot_tablet.png"))
+    print(f"\ndashboard screenshot: {shot} (copied to {out}; upright tablet: {out.with_name('dashboard_screenshot_tablet.png')})")
 
     assert problems == [], problems
     assert state["errors"] == [], state["errors"]
@@ -138,6 +146,8 @@ def test_the_page_draws_the_live_node(live: Live, tmp_path: Path) -> None:
     assert f"above the alert threshold {ALERT_A_W_M_S2:g} m/s^2" in text["#banner"]
     assert "Hz [(m/s^2)^2/Hz]" in text["#psd-peaks"] and "[(rad/s^2)^2/Hz]" in text["#psd-peaks"]
     assert canvases == 2
+    assert overflow <= 0, f"{overflow} px wider than an upright tablet"
+    assert 600 < chart_width <= 820
     assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

@@ -93,6 +93,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "fit": ("npts_roll.cli.fit", "identify stiffness and damping from a bag's measured spectra"),
     "monitor": ("npts_roll.cli.monitor", "watch the node's topics in the terminal"),
     "batch": ("npts_roll.cli.batch", "run a campaign of recordings on Dask: one table, one report"),
+    "dashboard": ("npts_roll.cli.dashboard", "serve the node's topics to Foxglove and a live web page"),
 }
 
 

@@ -125,7 +125,9 @@ def report_figure(
             if keep.any():
                 ax.semilogy(spectrum.freq_hz[keep], spectrum.psd[keep], **style)
                 drawn += 1
-        ax.set_title(label, loc="left", fontsize=10)
+        # y given: matplotlib then skips placing the title above every tick label it can find
+        # (Axes._update_title_position); no axis here has tick labels on top.
+        ax.set_title(label, loc="left", fontsize=10, y=1.0)
         ax.set_ylabel(ylabel)
         if band_limit_hz is not None and band_limit_hz < fmax_hz:
             ax.axvspan(band_limit_hz, fmax_hz, color="0.85", zorder=0,

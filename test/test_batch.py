@@ -203,10 +203,10 @@ def test_manifest_labels_and_per_row_parameters_and_resume_on_a_changed_paramete
     rel = os.path.relpath(recordings, folder)
     manifest = folder / "drives.csv"
 
-    def write(k_soft: str) -> None:
+    def write(k_soft: str, road: str = "arterial") -> None:
         manifest.write_text(
             "path,name,road,speed_kmh,K_n_per_m,params\n"
-            f"{rel}/small1,base,arterial,50,,\n"
+            f"{rel}/small1,base,{road},50,,\n"
             f"{rel}/small1,soft,arterial,50,{k_soft},\n"
             f"{rel}/small2,damped,highway,90,,stiff.yaml\n"
             f"{os.path.relpath(REPO / 'test' / 'data' / 'real', folder)}/test2.bag,jackal,campus,5,,\n"  # ROS 1
@@ -218,8 +218,12 @@ def test_manifest_labels_and_per_row_parameters_and_resume_on_a_changed_paramete
     run = cli(*args)
     assert run.returncode == 0, run.stderr
     header = (out / "campaign.csv").read_text().splitlines()[0].split(",")
-    assert header[:6] == ["name", "path", "road", "speed_kmh", "status", "error"]
+    # The labels, then the settings the rows differ by (a column, a params file), then the results.
+    assert header[:8] == ["name", "path", "road", "speed_kmh", "model.K_n_per_m", "model.C_ns_per_m", "status", "error"]
     rows = {r["name"]: r for r in read_rows(out / "campaign.csv")}
+    k0, c0 = repr(RollParams().K_n_per_m), repr(RollParams().C_ns_per_m)
+    assert [rows[n]["model.K_n_per_m"] for n in ("base", "soft", "damped")] == [k0, "200000.0", k0]
+    assert [rows[n]["model.C_ns_per_m"] for n in ("base", "soft", "damped")] == [c0, c0, "3000.0"]
     assert (rows["base"]["road"], rows["soft"]["speed_kmh"], rows["damped"]["road"]) == ("arterial", "50", "highway")
     settings = {n: json.loads((out / n / "summary.json").read_text())["settings"] for n in rows}
     assert settings["base"]["model.K_n_per_m"] == 330000.0 and settings["soft"]["model.K_n_per_m"] == 200000.0
@@ -235,11 +239,25 @@ def test_manifest_labels_and_per_row_parameters_and_resume_on_a_changed_paramete
     assert float(rows["soft"]["psd_npts_vertical_peak_hz"]) < float(rows["base"]["psd_npts_vertical_peak_hz"])
     assert rows["soft"]["patient_vertical_a_w_rms_m_s2"] != rows["base"]["patient_vertical_a_w_rms_m_s2"]
 
-    write("250000")  # one parameter changed: that row alone runs again
+    write("250000", road="collector")  # one parameter changed: that row alone runs again; a label, the table
     again = cli(*args)
     assert again.returncode == 0, again.stderr
     assert json.loads(again.stdout)["reused"] == 4
     assert json.loads((out / "soft" / "summary.json").read_text())["settings"]["model.K_n_per_m"] == 250000.0
+    rows = {r["name"]: r for r in read_rows(out / "campaign.csv")}
+    assert (rows["base"]["road"], rows["soft"]["model.K_n_per_m"]) == ("collector", "250000.0")
+
+
+def test_an_output_directory_that_is_the_recordings_folder_is_refused(tmp_path: Path) -> None:
+    # --out the folder searched: the rosbag2 directory "drive" would be its own output directory
+    # (and the replay's "not empty, delete it" would point at the recording).
+    small_bag(tmp_path / "drive", 1, duration_s=2.0)
+    before = sorted(p.name for p in (tmp_path / "drive").iterdir())
+    run = cli("batch", str(tmp_path), "--out", str(tmp_path), "--workers", "1")
+    assert run.returncode == 2, run.stderr
+    assert run.stderr.count("\n") == 1 and "the recording itself; choose an --out outside" in run.stderr
+    assert sorted(p.name for p in (tmp_path / "drive").iterdir()) == before
+    assert not (tmp_path / "campaign.csv").exists()
 
 
 @pytest.mark.parametrize(("manifest", "args", "message"), [

@@ -24,22 +24,25 @@ without rows, an unknown parameter) is an :class:`~npts_roll.core.errors.InputDa
 
 Names: each recording's directory is the last part of its path without the suffix
 (``drive1.mcap`` -> ``drive1``, the rosbag2 directory's own name). Where two recordings would
-share a name, each of them gets ``-`` and 8 hex digits of a hash of its path and its row, so
-names do not depend on the order of the inputs.
+share a name, each of them gets ``-`` and 8 hex digits of a hash of its path (and, for the same
+path listed with other settings, of those settings and its topic), so names do not depend on the
+order of the inputs, and a label changed in the manifest keeps the directory (the rerun reuses it).
 """
 
 from __future__ import annotations
 
 import csv
+import difflib
 import hashlib
 import json
 import re
+from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..core.errors import InputDataError, ParameterError
+from ..core.errors import InputDataError, NptsRollError, ParameterError
 from ..core.params import ROS_PREFIX
 from ..io.csvio import is_csv
 from ..tools.settings import Settings, check_values, default_values, load_values, parse_value
@@ -49,7 +52,7 @@ BAG_SUFFIXES = (".mcap", ".db3", ".bag")
 #: Manifest columns with a meaning of their own; the others are parameters or labels.
 SPECIAL_COLUMNS = ("path", "name", "topic", "params")
 #: Names campaign.csv uses itself: a label may not take one.
-_NAME_OK = re.compile(r"[^A-Za-z0-9._+-]+")
+_NAME_OK = re.compile(r"[^\w.+-]+")  # \w: any letter or digit (a name may be "ründe")
 
 
 @dataclass(frozen=True)
@@ -108,12 +111,30 @@ def _walk(directory: Path, skip: Path | None) -> Iterable[Path]:
             yield entry
 
 
-def _known_parameter(column: str) -> str | None:
+def _known_parameter(column: str, where: str) -> str | None:
+    """The node's parameter a manifest column names, or None for a label.
+
+    A column is a parameter by its full name (``conditioning.sensor_frame``), without ``model.``
+    (``K_n_per_m``) or by its last part when only one parameter ends so (``sensor_frame``,
+    ``mount_roll_rad``). A column that names a parameter only almost (a dotted name the node does
+    not have, a last part that several parameters share) is refused: taken for a label, its values
+    would be silently ignored.
+    """
     names = default_values()
     if column in names:
         return column
     if ROS_PREFIX + column in names:
         return ROS_PREFIX + column
+    ends = [n for n in names if n.rsplit(".", 1)[-1] == column]
+    if len(ends) == 1:
+        return ends[0]
+    if len(ends) > 1:
+        raise ParameterError(f"{where}: column {column} could be {' or '.join(ends)}; name the parameter in full")
+    if "." in column:
+        close = difflib.get_close_matches(column, list(names), n=1)
+        hint = f" (did you mean {close[0]}?)" if close else ""
+        raise ParameterError(f"{where}: column {column} is not a parameter of the node{hint}; a label's name "
+                             "may not contain a dot")
     return None
 
 
@@ -141,6 +162,11 @@ def read_manifest(path: Path) -> list[Entry]:
 def _manifest_rows(path: Path, reader: csv.DictReader[str], header: list[str]) -> list[Entry]:
     base = path.parent
     lower = {h.lower(): h for h in header}
+    params = {h: _known_parameter(h, f"manifest {path}") for h in header if h.lower() not in SPECIAL_COLUMNS}
+    targets = [p for p in params.values() if p is not None]
+    twice = sorted({p for p in targets if targets.count(p) > 1})
+    if twice:
+        raise ParameterError(f"manifest {path}: two columns set {twice[0]}; keep one")
     entries = []
     for row_no, row in enumerate(reader, start=1):  # rows of recordings (comments and blank lines not counted)
         where = f"manifest {path} row {row_no}"
@@ -156,7 +182,7 @@ def _manifest_rows(path: Path, reader: csv.DictReader[str], header: list[str]) -
         for column, text in cells.items():
             if column.lower() in SPECIAL_COLUMNS:
                 continue
-            param = _known_parameter(column)
+            param = params[column]
             if param is None:
                 labels[column] = text
             elif text:
@@ -175,8 +201,11 @@ def _manifest_rows(path: Path, reader: csv.DictReader[str], header: list[str]) -
     return entries
 
 
-def collect(inputs: Sequence[str], *, skip: Path | None = None) -> list[Entry]:
-    """Every recording the inputs name, in their order (directories sorted inside)."""
+def collect(inputs: Sequence[str], *, skip: Path | None = None, notes: list[str] | None = None) -> list[Entry]:
+    """Every recording the inputs name, in their order (directories sorted inside).
+
+    A recording given twice alike is kept once; ``notes`` gets a line for each such repeat.
+    """
     skip = skip.resolve() if skip is not None else None
     out: list[Entry] = []
     for text in inputs:
@@ -199,12 +228,16 @@ def collect(inputs: Sequence[str], *, skip: Path | None = None) -> list[Entry]:
             raise InputDataError(f"{path}: not a recording or a manifest (a bag, a rosbag2 directory, a .csv)")
     if not out:
         raise InputDataError("no recordings given")
-    # The same recording named twice (a file and its directory, say) runs once.
+    # The same recording named twice (a file and its directory, a row repeated) runs once, and says so:
+    # a row that silently went missing would be a row short in every count of the campaign.
     unique: dict[str, Entry] = {}
     for entry in out:
         key = json.dumps([str(entry.path.resolve()), entry.labels, entry.overrides, str(entry.params_file),
                           entry.topic, entry.name], sort_keys=True, default=str)
-        unique.setdefault(key, entry)
+        first = unique.setdefault(key, entry)
+        if first is not entry and notes is not None:
+            notes.append(f"{entry.source}: the same recording, labels and settings as {first.source}; "
+                         "it is one row of the table")
     out = list(unique.values())
     for entry in out:
         if not entry.path.exists():
@@ -215,13 +248,13 @@ def collect(inputs: Sequence[str], *, skip: Path | None = None) -> list[Entry]:
 def resolve_values(entry: Entry, base_values: Mapping[str, Any]) -> dict[str, Any]:
     """Every parameter of the entry's run: the campaign's, then its params file, then its columns; validated."""
     values = dict(base_values)
-    if entry.params_file is not None:
-        values.update(load_values(entry.params_file))
-    values.update(entry.overrides)
     try:
+        if entry.params_file is not None:
+            values.update(load_values(entry.params_file))
+        values.update(entry.overrides)
         settings = Settings.from_values(values)
-    except ParameterError as exc:
-        raise ParameterError(f"{entry.source}: {exc}") from None
+    except NptsRollError as exc:  # a params file that is missing or wrong: which row names it
+        raise type(exc)(f"{entry.source}: {exc}") from None
     return {name: settings.values[name] for name in default_values()}
 
 
@@ -230,24 +263,29 @@ def _base_name(path: Path) -> str:
     return _NAME_OK.sub("_", stem).lstrip(".") or "recording"
 
 
-def _key(entry: Entry, values: Mapping[str, Any]) -> str:
-    doc = {"path": str(entry.path.resolve()), "labels": entry.labels, "values": dict(sorted(values.items())),
-           "topic": entry.topic}
-    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
+def _hash(doc: object) -> str:
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:8]
 
 
 def unique_names(entries: Sequence[Entry], values: Sequence[Mapping[str, Any]]) -> list[str]:
-    """A directory name per entry, unique, derived from the path (see the module's docstring)."""
+    """A directory name per entry, unique, derived from the path (see the module's docstring).
+
+    The hash is of what the run depends on, never of the labels: a label changed in the manifest
+    keeps the recording's directory, so a rerun reuses it and only updates the table.
+    """
     bases = [(_NAME_OK.sub("_", e.name) if e.name else _base_name(e.path)) for e in entries]
     reserved = {"campaign.csv", "campaign.png"}
-    keys = [_key(e, v) for e, v in zip(entries, values, strict=True)]
-    count: dict[str, int] = {}
-    for b in bases:
-        count[b] = count.get(b, 0) + 1
+    paths = [str(e.path.resolve()) for e in entries]
+    # Two recordings of one name: the hash of each path. The same path listed with other settings
+    # (or another topic): the hash of the path, the settings and the topic.
+    per_base = Counter(bases)
+    per_path = Counter(zip(bases, paths, strict=True))
     names = []
-    for entry, base, key in zip(entries, bases, keys, strict=True):
-        if (count[base] > 1 and not entry.name) or base in reserved:
-            base = f"{base}-{key[:8]}"
+    for i, (entry, base, path) in enumerate(zip(entries, bases, paths, strict=True)):
+        if (not entry.name and per_base[base] > 1) or base in reserved:
+            same_path = per_path[base, path] > 1
+            key: list[Any] = [path, dict(sorted(values[i].items())), entry.topic] if same_path else [path]
+            base = f"{base}-{_hash(key)}"
         names.append(base)
     seen: dict[str, int] = {}
     out = []

@@ -45,10 +45,22 @@ def fit_columns(free: Iterable[str]) -> list[str]:
             "fit_mode1_hz", "fit_mode2_hz", "fit_mode3_hz"]
 
 
-def columns(labels: Sequence[str], *, fit_free: Sequence[str] | None = None) -> list[str]:
-    """Every column of the table, labels after the path."""
+def columns(labels: Sequence[str], *, fit_free: Sequence[str] | None = None,
+            settings: Sequence[str] = ()) -> list[str]:
+    """Every column of the table, labels after the path, then the settings that differ between rows."""
     fit = fit_columns(fit_free) if fit_free is not None else []
-    return [*HEAD, *labels, *STATUS, *RESULTS, *psd_columns(), *fit, "warnings", "wall_s"]
+    return [*HEAD, *labels, *settings, *STATUS, *RESULTS, *psd_columns(), *fit, "warnings", "wall_s"]
+
+
+def varying_settings(values: Sequence[Mapping[str, Any]]) -> list[str]:
+    """The parameters (the node's names, in its order) whose value is not the same for every recording.
+
+    A manifest's parameter columns and ``params`` files make rows differ by more than their labels;
+    the table names how, so two rows of one road and speed are not read as repeats.
+    """
+    if not values:
+        return []
+    return [name for name in values[0] if any(v.get(name) != values[0][name] for v in values[1:])]
 
 
 def own_columns(*, fit_free: Sequence[str] | None = None) -> set[str]:
@@ -83,13 +95,17 @@ def _cell(value: Any) -> Any:
 def write_campaign_csv(path: Path, rows: Sequence[Mapping[str, Any]], *, fit_free: Sequence[str] | None = None) -> Path:
     """Write the table atomically (a temporary name, then rename(2))."""
     labels = label_names(rows)
-    names = columns(labels, fit_free=fit_free)
+    settings = list(dict.fromkeys(k for row in rows for k in row.get("settings", {})))
+    names = columns(labels, fit_free=fit_free, settings=settings)
     tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
-    with tmp.open("w", newline="") as fh:
+    # UTF-8 whatever the locale (as the manifest is read): labels and paths may be "ründe", and a
+    # table written in the locale's encoding reads back garbled, or not at all, elsewhere.
+    with tmp.open("w", newline="", encoding="utf-8") as fh:
         writer = csv.DictWriter(fh, fieldnames=names, restval="", extrasaction="ignore")
         writer.writeheader()
         for row in rows:
-            flat = {**{k: _cell(v) for k, v in row.items() if k != "labels"}, **row.get("labels", {})}
+            flat = {**{k: _cell(v) for k, v in row.items() if k not in ("labels", "settings")},
+                    **{k: _cell(v) for k, v in row.get("settings", {}).items()}, **row.get("labels", {})}
             writer.writerow(flat)
     os.replace(tmp, path)
     return path

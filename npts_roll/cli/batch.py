@@ -93,7 +93,8 @@ def run_batch(args: argparse.Namespace) -> int:
               fit_free=tuple(ALIASES[n] for n in free))
     out = Path(os.path.abspath(args.out))
     base_values = flat_values(settings_from(args.params, settings_overrides(args)))
-    entries = collect(args.inputs, skip=out)
+    notes: list[str] = []
+    entries = collect(args.inputs, skip=out, notes=notes)
     values = [resolve_values(e, base_values) for e in entries]
     names = unique_names(entries, values)
     recordings = []
@@ -103,7 +104,13 @@ def run_batch(args: argparse.Namespace) -> int:
         # Absolute: a worker of an existing cluster runs in a directory of its own.
         path = os.path.abspath(entry.path)
         recordings.append(Recording(name, path, entry.labels, vals, topic, fingerprint(path, vals, topic, job)))
-    from ..batch.table import check_labels, label_names, write_campaign_csv
+    for rec in recordings:
+        # --out the recordings' own folder: a rosbag2 directory would be its own output directory.
+        target, source = (out / rec.name).resolve(), Path(rec.path).resolve()
+        if target == source or target in source.parents:
+            raise OutputError(f"{rec.path}: its output directory would be {target}, the recording itself; choose an "
+                              "--out outside the recordings' folders")
+    from ..batch.table import check_labels, label_names, varying_settings, write_campaign_csv
 
     fit_free = job.fit_free if job.fit else None
     check_labels(label_names({"labels": r.labels} for r in recordings), fit_free=fit_free)
@@ -112,6 +119,8 @@ def run_batch(args: argparse.Namespace) -> int:
 
     where = f"the Dask scheduler at {args.scheduler}" if args.scheduler else \
         f"a local cluster of {args.workers or os.cpu_count() or 1} worker processes"
+    for note in notes:
+        print(f"npts-roll batch: note: {note}", file=sys.stderr, flush=True)
     print(f"npts-roll batch: {len(recordings)} recordings on {where}", file=sys.stderr, flush=True)
     try:
         rows, reused = run_campaign(
@@ -121,6 +130,10 @@ def run_batch(args: argparse.Namespace) -> int:
     except KeyboardInterrupt as exc:
         exc.add_note(f"the cluster is shut down; recordings finished are kept in {out} and a rerun reuses them")
         raise
+    # The settings rows differ by (a manifest's parameter columns, params files) are columns of their own.
+    varying = varying_settings([r.values for r in recordings])
+    by_name = {r.name: r for r in recordings}
+    rows = [{**row, "settings": {k: by_name[row["name"]].values[k] for k in varying}} for row in rows]
     csv_path = write_campaign_csv(out / "campaign.csv", rows, fit_free=fit_free)
     png_path = out / "campaign.png"
     from ..batch.plot import plot_campaign

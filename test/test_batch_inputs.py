@@ -1,4 +1,4 @@
-"""``npts-roll batch``'s inputs and table without a cluster: manifest columns, directory names, the CSV's encoding.
+"""``npts-roll batch`` without a cluster: manifest columns, directory names, the table's encoding, the figure.
 
 The recordings here are stand-ins (a rosbag2 directory is a folder with a metadata.yaml); nothing
 is run, so each test takes milliseconds. What runs on a cluster is in test_batch.py.
@@ -12,9 +12,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.transforms import Bbox
 
 from npts_roll.batch.inputs import collect, resolve_values, unique_names
+from npts_roll.batch.plot import PATIENT_PSD_COLUMN, campaign_figure
 from npts_roll.batch.table import varying_settings, write_campaign_csv
 from npts_roll.core.errors import ParameterError
 from npts_roll.tools.settings import Settings, flat_values
@@ -71,7 +75,7 @@ def test_a_column_that_almost_names_a_parameter_is_refused(tmp_path: Path, heade
     fake_bag(tmp_path / "drive")
     manifest = tmp_path / "m.csv"
     manifest.write_text(f"{header}\n" + "drive" + ",1" * (header.count(",")) + "\n")
-    with pytest.raises(ParameterError, match="^manifest .*m.csv: ") as info:
+    with pytest.raises(ParameterError, match=r"^manifest .*m\.csv: ") as info:
         collect([str(manifest)])
     assert message in str(info.value)
 
@@ -136,3 +140,54 @@ def test_write_campaign_csv_puts_the_settings_after_the_labels(tmp_path: Path) -
         got = list(reader)
     assert list(reader.fieldnames or [])[:5] == ["name", "path", "road", "model.K_n_per_m", "status"]
     assert [r["model.K_n_per_m"] for r in got] == ["330000.0", "200000.0"]
+
+
+def campaign_rows(out_dir: Path, n: int, *, label: bool) -> list[dict[str, object]]:
+    """n recordings as the table holds them, every fifth band-limited, each with a patient PSD."""
+    rows: list[dict[str, object]] = []
+    f_hz = np.linspace(0.0, 50.0, 129)
+    for i in range(n):
+        name = f"recording_{i:03d}_of_a_long_and_descriptive_drive"
+        (out_dir / name).mkdir(parents=True)
+        psd = np.column_stack([f_hz, (1.0 + i / n) / (1.0 + (f_hz - 8.0) ** 2)])
+        np.savetxt(out_dir / name / "psd.csv", psd, delimiter=",", header=f"frequency_hz,{PATIENT_PSD_COLUMN}",
+                   comments="")
+        rows.append({"name": name, "status": "ok", "labels": {"road": ("arterial", "gravel")[i % 2]} if label else {},
+                     "patient_vertical_a_w_rms_m_s2": 2.0 + i / n, "patient_vertical_health_zone": "caution",
+                     "patient_vertical_hgcz_lower_m_s2": 3.0, "patient_vertical_hgcz_upper_m_s2": 6.0,
+                     "band_limit_hz": 40.0 if i % 5 == 0 else 80.0, "gravity_check": "ok"})
+    return rows
+
+
+def overlaps(boxes: list[Bbox]) -> bool:
+    return any(a.overlaps(b) for i, a in enumerate(boxes) for b in boxes[i + 1:])
+
+
+def test_campaign_figure_stays_readable_with_many_recordings(tmp_path: Path) -> None:
+    rows = campaign_rows(tmp_path, 80, label=False)
+    fig = campaign_figure(rows, tmp_path)
+    renderer = FigureCanvasAgg(fig).get_renderer()
+    fig.draw(renderer)  # the layout as campaign.png has it
+    ax_aw, ax_psd = fig.axes[:2]
+    ticks = [t for t in ax_aw.get_xticklabels() if t.get_text()]
+    assert 0 < len(ticks) <= 30
+    boxes = [t.get_window_extent(renderer) for t in ticks]
+    assert not overlaps(boxes)  # no name written over another
+    psd_top = ax_psd.get_tightbbox(renderer)
+    assert psd_top is not None and all(b.y0 > psd_top.y1 for b in boxes)  # nor over panel (b)
+    # 16 band-limited points: no text beside each (it would pile up), the legend says it with the count.
+    assert not ax_aw.texts
+    legend = ax_aw.get_legend()
+    assert legend is not None and "caveat: 0.5-40 Hz only (16)" in [t.get_text() for t in legend.get_texts()]
+    # 80 PSDs in 10 colours would repeat them: one colour, no legend that lists a colour for several.
+    assert ax_psd.get_legend() is None and len({line.get_color() for line in ax_psd.get_lines()}) == 1
+    # Grouped by a label of two values, the PSDs have two colours and a legend of them.
+    grouped = campaign_figure(campaign_rows(tmp_path / "labelled", 80, label=True), tmp_path / "labelled",
+                              label="road")
+    psd_legend = grouped.axes[1].get_legend()
+    assert psd_legend is not None and [t.get_text() for t in psd_legend.get_texts()] == ["arterial", "gravel"]
+
+
+def test_campaign_figure_writes_the_caveat_beside_each_of_a_few_points(tmp_path: Path) -> None:
+    fig = campaign_figure(campaign_rows(tmp_path, 6, label=False), tmp_path)
+    assert [t.get_text() for t in fig.axes[0].texts] == ["0.5-40 Hz only", "0.5-40 Hz only"]

@@ -12,12 +12,15 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..analysis.iso2631 import ISO_BAND_HZ
 from .task import OK
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 #: Marker colour per health zone (ISO 2631-1 Annex B: below, within, above the caution zone).
 ZONE_COLOURS = {"below": "tab:green", "caution": "tab:orange", "above": "tab:red"}
@@ -27,6 +30,16 @@ PATIENT_PSD_COLUMN = "patient_vertical_(m/s^2)^2/Hz"
 FMAX_HZ = 40.0
 #: At most this many entries in a legend; more recordings are drawn but not listed.
 MAX_LEGEND = 12
+#: Colours of the PSD panel (matplotlib's cycle): more groups than this would share colours, so
+#: they are drawn in one colour, unlisted.
+N_COLOURS = 10
+#: At most this many tick labels under panel (a); more groups get every k-th one.
+MAX_TICK_LABELS = 30
+#: Longest tick label [characters]; longer names are cut with an ellipsis (campaign.csv has them whole).
+TICK_CHARS = 24
+#: Caveats are written beside their points when there are at most this many points (more would
+#: run into each other); otherwise the legend lists each caveat with its count.
+MAX_NOTES = 12
 
 
 def _patient_psd(psd_csv: Path) -> tuple[np.ndarray, np.ndarray] | None:
@@ -43,17 +56,27 @@ def _patient_psd(psd_csv: Path) -> tuple[np.ndarray, np.ndarray] | None:
 def plot_campaign(path: Path, rows: Sequence[Mapping[str, Any]], out_dir: Path, *, label: str | None = None) -> Path:
     """Draw the campaign figure into ``path``; ``label`` groups the recordings (the first label column)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    FigureCanvasAgg(campaign_figure(rows, out_dir, label=label)).print_png(path)
+    return path
+
+
+def campaign_figure(rows: Sequence[Mapping[str, Any]], out_dir: Path, *, label: str | None = None) -> Figure:
+    """The campaign figure (see :func:`plot_campaign`), readable with a few recordings or hundreds."""
     from matplotlib.figure import Figure
 
     ok = [r for r in rows if r.get("status") == OK]
     def group(r: Mapping[str, Any]) -> str:
         return str(r.get("labels", {}).get(label, "")) if label else str(r["name"])
     groups = list(dict.fromkeys(group(r) for r in ok))
-    colours = {g: f"C{i % 10}" for i, g in enumerate(groups)}
-    fig = Figure(figsize=(9, 8), dpi=100)
+    few = len(groups) <= N_COLOURS
+    colours = {g: f"C{i}" if few else "C0" for i, g in enumerate(groups)}
+    # Constrained layout: long, rotated tick labels under (a) push (b) down instead of running into it.
+    fig = Figure(figsize=(9, 8), dpi=100, layout="constrained")
     ax_aw, ax_psd = fig.subplots(2, 1)
     zones_seen: set[str] = set()
-    caveated = 0
+    caveated: list[tuple[float, float, str]] = []
+    n_points = sum(1 for r in ok if r.get("patient_vertical_a_w_rms_m_s2") is not None)
     for gi, g in enumerate(groups):
         members = [r for r in ok if group(r) == g and r.get("patient_vertical_a_w_rms_m_s2") is not None]
         offsets = np.linspace(-0.25, 0.25, len(members)) if len(members) > 1 else np.zeros(len(members))
@@ -71,15 +94,16 @@ def plot_campaign(path: Path, rows: Sequence[Mapping[str, Any]], out_dir: Path, 
             # A number with a caveat must not read like one without: the caveat is written beside it.
             caveat = caveats(r)
             if caveat:
-                ax_aw.plot([x], [a_w], "o", ms=13, mfc="none", mec="tab:red", mew=1.2,
-                           label=None if caveated else "caveat (see campaign.csv warnings)")
-                ax_aw.annotate(caveat, (x, a_w), xytext=(9, -3), textcoords="offset points", fontsize=7,
-                               color="tab:red")
-                caveated += 1
+                caveated.append((x, a_w, caveat))
+    _draw_caveats(ax_aw, caveated, beside=n_points <= MAX_NOTES)
     ax_aw.add_patch(_rect(-10.0, 1.0, 1.0, label="ISO 2631-1 Annex B caution zone at the record's duration"))
-    ax_aw.set_xticks(range(len(groups)))
-    ax_aw.set_xticklabels(groups, rotation=30 if len(groups) > 6 else 0, ha="right" if len(groups) > 6 else "center",
-                          fontsize=8)
+    step = -(-len(groups) // MAX_TICK_LABELS)  # every k-th, so at most MAX_TICK_LABELS are written
+    ticks = list(range(0, len(groups), step))
+    ax_aw.set_xticks(ticks)
+    rotation = 0 if len(ticks) <= 6 else 30 if len(ticks) <= 12 else 90  # upright, the names of many fit side by side
+    ax_aw.set_xticklabels([_short(groups[i]) for i in ticks], rotation=rotation, fontsize=8,
+                          ha="right" if rotation == 30 else "center",
+                          rotation_mode="anchor" if rotation == 30 else "default")
     ax_aw.set_xlim(-0.6, max(len(groups) - 0.4, 0.6))
     ax_aw.set_yscale("log")
     from matplotlib.ticker import FuncFormatter
@@ -102,20 +126,41 @@ def plot_campaign(path: Path, rows: Sequence[Mapping[str, Any]], out_dir: Path, 
         f_hz, p = psd
         keep = (f_hz > 0.0) & (f_hz <= FMAX_HZ * 1.05) & (p > 0.0)
         g = group(r)
-        show = g not in listed and len(listed) < MAX_LEGEND
-        ax_psd.semilogy(f_hz[keep], p[keep], color=colours[g], lw=1.0, alpha=0.8, label=g if show else None)
+        show = few and g not in listed and len(listed) < MAX_LEGEND
+        ax_psd.semilogy(f_hz[keep], p[keep], color=colours[g], lw=1.0, alpha=0.8 if few else 0.35,
+                        label=_short(g) if show else None)
         listed.add(g)
     ax_psd.set_xlim(0.0, FMAX_HZ)
     ax_psd.set_xlabel("frequency [Hz]")
     ax_psd.set_ylabel("PSD [(m/s$^2$)$^2$/Hz]")
-    ax_psd.set_title("(b) patient, vertical (model), by " + (label or "recording"), loc="left", fontsize=10)
+    by = f"by {label or 'recording'}" if few else f"{len(groups)} {'values of ' + label if label else 'recordings'}, " \
+        "overlaid in one colour"
+    ax_psd.set_title(f"(b) patient, vertical (model), {by}", loc="left", fontsize=10)
     ax_psd.grid(True, alpha=0.3)
-    if listed:
+    if listed and few:
         ax_psd.legend(fontsize=8, loc="upper right", title=label)
     fig.suptitle("campaign: ISO 2631-1 indicators (adult-derived) and spectra", fontsize=11)
-    fig.subplots_adjust(left=0.1, right=0.97, top=0.92, bottom=0.08, hspace=0.4)
-    FigureCanvasAgg(fig).print_png(path)
-    return path
+    return fig
+
+
+def _short(text: str) -> str:
+    return text if len(text) <= TICK_CHARS else text[: TICK_CHARS - 1] + "\u2026"
+
+
+def _draw_caveats(ax: Any, caveated: Sequence[tuple[float, float, str]], *, beside: bool) -> None:
+    """A red ring on each qualified point; its caveat beside it, or in the legend with a count."""
+    counts: dict[str, int] = {}
+    for _, _, caveat in caveated:
+        counts[caveat] = counts.get(caveat, 0) + 1
+    labelled: set[str] = set()
+    for x, a_w, caveat in caveated:
+        if beside:
+            text = None if labelled else "caveat (see campaign.csv warnings)"
+            ax.annotate(caveat, (x, a_w), xytext=(9, -3), textcoords="offset points", fontsize=7, color="tab:red")
+        else:  # written beside dozens of points they would cover each other
+            text = None if caveat in labelled else f"caveat: {caveat} ({counts[caveat]})"
+        ax.plot([x], [a_w], "o", ms=13, mfc="none", mec="tab:red", mew=1.2, label=text)
+        labelled.add("" if beside else caveat)
 
 
 def caveats(row: Mapping[str, Any]) -> str:

@@ -191,3 +191,15 @@ def test_campaign_figure_stays_readable_with_many_recordings(tmp_path: Path) -> 
 def test_campaign_figure_writes_the_caveat_beside_each_of_a_few_points(tmp_path: Path) -> None:
     fig = campaign_figure(campaign_rows(tmp_path, 6, label=False), tmp_path)
     assert [t.get_text() for t in fig.axes[0].texts] == ["0.5-40 Hz only", "0.5-40 Hz only"]
+
+
+def test_a_name_column_cannot_leave_the_output_directory(tmp_path: Path) -> None:
+    fake_bag(tmp_path / "a")
+    fake_bag(tmp_path / "b")
+    fake_bag(tmp_path / "c")
+    manifest = tmp_path / "m.csv"
+    manifest.write_text("path,name\na,..\nb,../../etc\nc,.hidden\n")
+    entries = collect([str(manifest)])
+    names = unique_names(entries, [{}] * 3)
+    assert names == ["recording", "_.._etc", "hidden"]
+    assert all(Path(n).name == n and not n.startswith(".") for n in names)

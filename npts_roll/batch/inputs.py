@@ -260,7 +260,12 @@ def resolve_values(entry: Entry, base_values: Mapping[str, Any]) -> dict[str, An
 
 def _base_name(path: Path) -> str:
     stem = path.name if path.is_dir() else path.stem
-    return _NAME_OK.sub("_", stem).lstrip(".") or "recording"
+    return _safe_name(stem)
+
+
+def _safe_name(text: str) -> str:
+    """A directory name of its own under DIR: no separator, and no leading dot (``..`` is DIR's parent)."""
+    return _NAME_OK.sub("_", text).lstrip(".") or "recording"
 
 
 def _hash(doc: object) -> str:
@@ -273,7 +278,7 @@ def unique_names(entries: Sequence[Entry], values: Sequence[Mapping[str, Any]]) 
     The hash is of what the run depends on, never of the labels: a label changed in the manifest
     keeps the recording's directory, so a rerun reuses it and only updates the table.
     """
-    bases = [(_NAME_OK.sub("_", e.name) if e.name else _base_name(e.path)) for e in entries]
+    bases = [(_safe_name(e.name) if e.name else _base_name(e.path)) for e in entries]
     reserved = {"campaign.csv", "campaign.png"}
     paths = [str(e.path.resolve()) for e in entries]
     # Two recordings of one name: the hash of each path. The same path listed with other settings

@@ -1,7 +1,8 @@
 """``npts-roll batch`` without a cluster: manifest columns, directory names, the table's encoding, the figure.
 
-The recordings here are stand-ins (a rosbag2 directory is a folder with a metadata.yaml); nothing
-is run, so each test takes milliseconds. What runs on a cluster is in test_batch.py.
+The recordings here are stand-ins (a rosbag2 directory is a folder with a metadata.yaml), but for
+one CSV that the campaign's task function runs in this process; each test takes a second or less.
+What runs on a cluster is in test_batch.py.
 """
 
 from __future__ import annotations
@@ -18,8 +19,9 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.transforms import Bbox
 
 from npts_roll.batch.inputs import collect, resolve_values, unique_names
-from npts_roll.batch.plot import PATIENT_PSD_COLUMN, campaign_figure
+from npts_roll.batch.plot import PATIENT_PSD_COLUMN, campaign_figure, caveats
 from npts_roll.batch.table import varying_settings, write_campaign_csv
+from npts_roll.batch.task import Job, Recording, run_recording
 from npts_roll.core.errors import ParameterError
 from npts_roll.tools.settings import Settings, flat_values
 
@@ -203,3 +205,24 @@ def test_a_name_column_cannot_leave_the_output_directory(tmp_path: Path) -> None
     names = unique_names(entries, [{}] * 3)
     assert names == ["recording", "_.._etc", "hidden"]
     assert all(Path(n).name == n and not n.startswith(".") for n in names)
+
+
+def test_a_row_says_why_samples_were_rejected_and_the_figure_rings_it(tmp_path: Path) -> None:
+    # A logger's export with 300 non-finite rows, 10 repeated stamps and a 3 s gap, run by the very
+    # replay a campaign task runs: the row gives the causes beside the totals, and the point is ringed.
+    rng = np.random.default_rng(3)
+    fs_hz, n = 200.0, 6000
+    t = np.arange(n) / fs_hz
+    data = np.column_stack([t, np.zeros(n), np.zeros(n), 9.81 + 0.8 * np.sin(2 * np.pi * 3.0 * t)
+                            + 0.05 * rng.standard_normal(n), 0.05 * np.sin(2 * np.pi * 2.0 * t), np.zeros(n), np.zeros(n)])
+    data[100:400, 3] = np.nan
+    data[4000:4010, 0] = data[3999, 0]
+    data = np.delete(data, np.s_[3000:3600], axis=0)
+    recording = tmp_path / "logger.csv"
+    np.savetxt(recording, data, delimiter=",", header="t,ax,ay,az,gx,gy,gz", comments="", fmt="%.9g")
+    rec = Recording("logger", str(recording), {}, flat_values(Settings.defaults()))
+    row = run_recording(rec, Job(write_mcap=False, plot=False), str(tmp_path / "out"))
+    assert row["status"] == "ok", row["error"]
+    assert row["rejected"] == 310 and "nonfinite 300" in row["rejected_reasons"] and "duplicate 10" in row["rejected_reasons"]
+    assert row["resets"] >= 1 and row["reset_reasons"].startswith("gap ")
+    assert caveats(row) == f"310 rejected, {row['resets']} resets"

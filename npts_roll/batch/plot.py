@@ -155,7 +155,7 @@ def _draw_caveats(ax: Any, caveated: Sequence[tuple[float, float, str]], *, besi
     labelled: set[str] = set()
     for x, a_w, caveat in caveated:
         if beside:
-            text = None if labelled else "caveat (see campaign.csv warnings)"
+            text = None if labelled else "caveat (see campaign.csv: warnings, rejected, resets)"
             ax.annotate(caveat, (x, a_w), xytext=(9, -3), textcoords="offset points", fontsize=7, color="tab:red")
         else:  # written beside dozens of points they would cover each other
             text = None if caveat in labelled else f"caveat: {caveat} ({counts[caveat]})"
@@ -171,6 +171,12 @@ def caveats(row: Mapping[str, Any]) -> str:
         out.append(f"{ISO_BAND_HZ[0]:g}-{float(band):.3g} Hz only")
     if row.get("gravity_check") == "warn":
         out.append("mounting?")
+    # Samples left out (non-finite, saturated, duplicate stamps, ...) and integrator restarts (gaps):
+    # the metrics cover less than the record.
+    if row.get("rejected"):
+        out.append(f"{int(row['rejected'])} rejected")
+    if row.get("resets"):
+        out.append(f"{int(row['resets'])} resets")
     return ", ".join(out)
 
 

@@ -22,6 +22,7 @@ HEAD = ("name", "path")
 STATUS = ("status", "error")
 RESULTS = (
     "topic", "duration_s", "rate_hz", "messages_read", "answered", "rejected", "decode_rejected", "resets",
+    "rejected_reasons", "reset_reasons",
     "band_limit_hz", "gravity_check", "floor_vertical_rms_m_s2", "patient_vertical_rms_m_s2",
     "patient_vertical_a_w_rms_m_s2", "patient_vertical_vdv_m_s175", "patient_vertical_mtvv_exp_m_s2",
     "patient_vertical_crest_factor", "patient_vertical_health_zone",

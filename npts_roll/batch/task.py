@@ -223,6 +223,8 @@ def summary_columns(summary: Mapping[str, Any], psd_csv: Path) -> dict[str, Any]
         "rejected": _total(summary.get("rejected")),
         "decode_rejected": _total(summary.get("decode_rejected")),
         "resets": _total(summary.get("resets")),
+        "rejected_reasons": _reasons(summary.get("rejected"), summary.get("decode_rejected")),
+        "reset_reasons": _reasons(summary.get("resets")),
         "band_limit_hz": summary.get("band_limit_hz"),
         "gravity_check": _gravity(summary.get("gravity_check")),
         "floor_vertical_rms_m_s2": summary.get("floor_vertical_rms_m_s2"),
@@ -242,6 +244,17 @@ def summary_columns(summary: Mapping[str, Any], psd_csv: Path) -> dict[str, Any]
     cols.update(psd_peaks(psd_csv, measured, prefix="measured_"))
     cols["warnings"] = "; ".join(one_line(w) for w in summary.get("warnings") or ())
     return cols
+
+
+def _reasons(*counts: Any) -> str:
+    """``nonfinite 300, duplicate 10``: the causes of a count, so a total is not read without them."""
+    out: dict[str, int] = {}
+    for c in counts:
+        if isinstance(c, Mapping):
+            for k, v in c.items():
+                if v:
+                    out[str(k)] = out.get(str(k), 0) + int(v)
+    return ", ".join(f"{k} {v}" for k, v in out.items())
 
 
 def _gravity(check: Any) -> str:

@@ -226,3 +226,9 @@ def test_a_row_says_why_samples_were_rejected_and_the_figure_rings_it(tmp_path: 
     assert row["rejected"] == 310 and "nonfinite 300" in row["rejected_reasons"] and "duplicate 10" in row["rejected_reasons"]
     assert row["resets"] >= 1 and row["reset_reasons"].startswith("gap ")
     assert caveats(row) == f"310 rejected, {row['resets']} resets"
+
+
+def test_campaign_figure_of_a_campaign_where_every_recording_failed(tmp_path: Path) -> None:
+    rows = [{"name": "bad", "path": "/bad.mcap", "labels": {}, "status": "error", "error": "cannot read it"}]
+    fig = campaign_figure(rows, tmp_path)
+    assert "(1 failed, not shown)" in fig.axes[0].get_title(loc="left")

@@ -97,7 +97,7 @@ def campaign_figure(rows: Sequence[Mapping[str, Any]], out_dir: Path, *, label: 
                 caveated.append((x, a_w, caveat))
     _draw_caveats(ax_aw, caveated, beside=n_points <= MAX_NOTES)
     ax_aw.add_patch(_rect(-10.0, 1.0, 1.0, label="ISO 2631-1 Annex B caution zone at the record's duration"))
-    step = -(-len(groups) // MAX_TICK_LABELS)  # every k-th, so at most MAX_TICK_LABELS are written
+    step = max(1, -(-len(groups) // MAX_TICK_LABELS))  # every k-th, so at most MAX_TICK_LABELS are written
     ticks = list(range(0, len(groups), step))
     ax_aw.set_xticks(ticks)
     rotation = 0 if len(ticks) <= 6 else 30 if len(ticks) <= 12 else 90  # upright, the names of many fit side by side

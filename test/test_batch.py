@@ -267,6 +267,7 @@ def test_an_output_directory_that_is_the_recordings_folder_is_refused(tmp_path: 
     ("path,road\n", [], "a header but no recordings"),
     ("path,road\n{r}/small1,x,extra\n", [], "row 1: more cells than columns"),
     ("path,status\n{r}/small1,x\n", [], "column status is a column of campaign.csv"),
+    ("path,topic\n{r}/logger.csv,/floor/imu\n", [], "row 1: {r}/logger.csv is a CSV recording, it has no topics"),
     (None, ["small1", "--workers", "0"], "--workers must be at least 1"),
     (None, ["small1", "--memory-limit", "lots"], "--memory-limit: 'lots' is not a size"),
 ])
@@ -278,7 +279,7 @@ def test_usage_errors_are_one_line_and_exit_2(recordings: Path, tmp_path: Path, 
         inputs = [str(tmp_path / "m.csv"), *inputs]
     run = cli("batch", *inputs, "--out", str(tmp_path / "out"))
     assert run.returncode == 2
-    assert run.stderr.count("\n") == 1 and message in run.stderr and "Traceback" not in run.stderr
+    assert run.stderr.count("\n") == 1 and message.format(r=recordings) in run.stderr and "Traceback" not in run.stderr
     assert not (tmp_path / "out").exists()  # refused before anything was written
 
 

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from ..analysis.identify import ALIASES, DEFAULT_FREE
-from ..core.errors import FitError, OutputError, ParameterError
+from ..core.errors import FitError, InputDataError, OutputError, ParameterError
 from ..io.csvio import add_csv_arguments, csv_options, is_csv
 from ..tools.settings import add_settings_shortcuts, flat_values, settings_from, settings_overrides
 
@@ -101,6 +101,9 @@ def run_batch(args: argparse.Namespace) -> int:
     for entry, name, vals in zip(entries, names, values, strict=True):
         # The campaign's --topic names the bags' topic; a CSV recording has none.
         topic = entry.topic or (None if is_csv(entry.path) else args.topic)
+        if entry.topic and is_csv(entry.path):
+            raise InputDataError(f"{entry.source}: {entry.path} is a CSV recording, it has no topics; leave its "
+                                 "topic cell empty")
         # Absolute: a worker of an existing cluster runs in a directory of its own.
         path = os.path.abspath(entry.path)
         recordings.append(Recording(name, path, entry.labels, vals, topic, fingerprint(path, vals, topic, job)))

@@ -232,3 +232,14 @@ def test_campaign_figure_of_a_campaign_where_every_recording_failed(tmp_path: Pa
     rows = [{"name": "bad", "path": "/bad.mcap", "labels": {}, "status": "error", "error": "cannot read it"}]
     fig = campaign_figure(rows, tmp_path)
     assert "(1 failed, not shown)" in fig.axes[0].get_title(loc="left")
+
+
+def test_a_label_column_taken_for_a_parameter_says_so(tmp_path: Path) -> None:
+    # "level" is conditioning.level's last part: a road-level label is refused with a way out.
+    fake_bag(tmp_path / "drive")
+    manifest = tmp_path / "m.csv"
+    manifest.write_text("path,level\ndrive,high\n")
+    [entry] = collect([str(manifest)])
+    with pytest.raises(ParameterError) as info:
+        resolve_values(entry, flat_values(Settings.defaults()))
+    assert str(info.value).endswith("(column level is taken for conditioning.level; if it is a label, rename it)")

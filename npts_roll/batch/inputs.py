@@ -67,6 +67,17 @@ class Entry:
     name: str | None = None
     source: str = ""
     """Where it came from, for messages (``manifest.csv row 3``)."""
+    short_columns: dict[str, str] = field(default_factory=dict)
+    """Parameter -> the column that names it by its last part (``level``), for messages."""
+
+    def hint(self) -> str:
+        return _short_hint(self.short_columns)
+
+
+def _short_hint(short_columns: Mapping[str, str]) -> str:
+    """What to do when a column named by a parameter's last part was meant as a label, for the end of a message."""
+    taken = ", ".join(f"column {c} is taken for {p}" for p, c in short_columns.items())
+    return f" ({taken}; if it is a label, rename it)" if taken else ""
 
 
 def is_rosbag2_dir(path: Path) -> bool:
@@ -187,15 +198,21 @@ def _manifest_rows(path: Path, reader: csv.DictReader[str], header: list[str]) -
                 labels[column] = text
             elif text:
                 overrides[param] = parse_value(text)
+        short = {p: c for c, p in params.items() if p is not None and c != p and ROS_PREFIX + c != p
+                 and p in overrides}
         if overrides:
-            overrides = check_values(overrides, source=where)
+            try:
+                overrides = check_values(overrides, source=where)
+            except ParameterError as exc:
+                raise ParameterError(f"{exc}{_short_hint(short)}") from None
         params_cell = cells.get(lower.get("params", ""), "") if "params" in lower else ""
         params_file = None
         if params_cell:
             params_file = Path(params_cell) if Path(params_cell).is_absolute() else base / params_cell
         entries.append(Entry(rec_path, labels, overrides, params_file,
                              topic=(cells.get(lower["topic"]) or None) if "topic" in lower else None,
-                             name=(cells.get(lower["name"]) or None) if "name" in lower else None, source=where))
+                             name=(cells.get(lower["name"]) or None) if "name" in lower else None, source=where,
+                             short_columns=short))
     if not entries:
         raise InputDataError(f"manifest {path}: a header but no recordings")
     return entries
@@ -254,7 +271,7 @@ def resolve_values(entry: Entry, base_values: Mapping[str, Any]) -> dict[str, An
         values.update(entry.overrides)
         settings = Settings.from_values(values)
     except NptsRollError as exc:  # a params file that is missing or wrong: which row names it
-        raise type(exc)(f"{entry.source}: {exc}") from None
+        raise type(exc)(f"{entry.source}: {exc}{entry.hint()}") from None
     return {name: settings.values[name] for name in default_values()}
 
 

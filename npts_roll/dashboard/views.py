@@ -48,6 +48,12 @@ ACCEL_PERIOD_NS: Final = 100_000_000
 STATUS_PERIOD_NS: Final = 1_000_000_000
 #: Diagnostics come at 1 Hz; this long without them, the node is reported gone [s].
 DIAGNOSTICS_STALE_S: Final = 3.0
+#: The node answers every floor/imu sample on patient/accel; this long without one, the numbers
+#: shown are no longer live (no input, or the node stopped answering) [s].
+SAMPLES_STALE_S: Final = 2.0
+#: Metrics come at the node's psd_rate_hz; this many periods without one (at least
+#: DIAGNOSTICS_STALE_S), the exposure shown is no longer live.
+METRICS_STALE_PERIODS: Final = 3.0
 LEVEL_NAMES: Final[Mapping[int, str]] = {0: "OK", 1: "WARN", 2: "ERROR", 3: "STALE"}
 
 #: ISO 2631-1:1997 Annex C.2.3, approximate comfort reactions in public transport, by the
@@ -174,6 +180,8 @@ class DashboardState:
         self.metrics: dict[str, float] = {}
         self.diag: dict[str, Any] | None = None
         self.diag_wall_s: float | None = None
+        self.samples_wall_s: float | None = None  # the last patient/accel received
+        self.metrics_wall_s: float | None = None  # the last vibration/patient received
         self.decode_errors: dict[str, str] = {}
         self.started_s = time.time()
         self._imu_rate = _Rate()
@@ -196,7 +204,9 @@ class DashboardState:
             if topic in self._psd:
                 return [self._on_psd(self._psd[topic], raw)]
             if topic == self._metrics_topic:
-                return [self._on_metrics(raw)]
+                published = self._on_metrics(raw)
+                self.metrics_wall_s = now_s
+                return [published]
             if topic == topics.DIAGNOSTICS:
                 return self._on_diagnostics(raw, receive_ns)
         except (NptsRollError, AttributeError, ValueError, TypeError) as exc:
@@ -217,6 +227,7 @@ class DashboardState:
         self.envelopes[body].push(stamp_ns, float(msg.accel.linear.z))
         if body == "patient":
             self._output_rate.add(now_s)
+            self.samples_wall_s = now_s
 
     def _accel_due(self, now_ns: int) -> Published:
         if now_ns < self._next_accel_ns:
@@ -296,41 +307,80 @@ class DashboardState:
         out["enumerations"] = {name: list(codes) for name, codes in enums.items()}
         return out
 
-    def alerts(self) -> list[str]:
-        """The patient's exposure above the user's thresholds, one line each."""
+    def alerts(self, stale_for_s: float | None = None) -> list[str]:
+        """The patient's exposure above the user's thresholds, one line each; with ``stale_for_s``
+        (the values are not live), each line says how old its value is."""
         out = []
         th = self.thresholds
+        old = "" if stale_for_s is None else f" (last value, {stale_for_s:.0f} s old: not live)"
         for axis in topics.AXIS_WEIGHTING:
             for value_name, limit, unit, label in (("a_w_rms_m_s2", th.a_w_m_s2, "m/s^2", "a_w"),
                                                    ("vdv_m_s175", th.vdv_m_s175, "m/s^1.75", "VDV")):
                 value = self.metrics.get(topics.metric_name(axis, value_name), math.nan)
                 if limit is not None and math.isfinite(value) and value > limit:
-                    out.append(f"patient {axis} {label} {value:.3g} {unit} is above the alert threshold {limit:g} {unit}")
+                    out.append(f"patient {axis} {label} {value:.3g} {unit} is above the alert threshold "
+                               f"{limit:g} {unit}{old}")
         return out
 
+    def not_live(self, now_s: float) -> str | None:
+        """Why the numbers shown are not live as of ``now_s`` (None: they are).
+
+        Live means the node reports (diagnostics), answers samples (patient/accel) and publishes
+        its exposure (vibration/patient): a node that died, an IMU that stopped, a dashboard that
+        lost the node each leave the last values in place, and they must not read as current.
+        """
+        where = f" in {self.namespace}" if self.namespace.strip("/") else ""
+        if self.diag_wall_s is None:
+            return f"no diagnostics from {self.diagnostic_name}: is roll_node running{where}?"
+        if (age := now_s - self.diag_wall_s) > DIAGNOSTICS_STALE_S:
+            return f"no diagnostics from {self.diagnostic_name} for {age:.0f} s: has roll_node stopped?"
+        if self.samples_wall_s is None:
+            return "no samples answered yet (no input on floor/imu?)"
+        if (age := now_s - self.samples_wall_s) > SAMPLES_STALE_S:
+            return f"no samples answered for {age:.0f} s (no input on floor/imu?)"
+        if self.metrics_wall_s is None:
+            return None  # none shown yet, so none stale: the node is still gathering its first
+        period_s = _psd_period_s((self.diag or {}).get("values", {}))
+        if (age := now_s - self.metrics_wall_s) > max(DIAGNOSTICS_STALE_S, METRICS_STALE_PERIODS * period_s):
+            return f"no exposure metrics for {age:.0f} s"
+        return None
+
     def status(self, now_s: float) -> dict[str, Any]:
-        """Level, message, input rate, warnings and alerts as of ``now_s`` (wall clock [s])."""
+        """Level, message, input rate, warnings and alerts as of ``now_s`` (wall clock [s]).
+
+        With the node's diagnostics stale, nothing of them is passed on as current: the level is
+        None ("NO NODE") and the rates and counters are null, so a page cannot show the last
+        "OK, 500 Hz" of a node that has gone.
+        """
         warnings: list[str] = []
-        diag = self.diag
-        values: Mapping[str, str] = diag["values"] if diag else {}
         age = None if self.diag_wall_s is None else max(0.0, now_s - self.diag_wall_s)
+        diag = self.diag if age is not None and age <= DIAGNOSTICS_STALE_S else None
+        values: Mapping[str, str] = diag["values"] if diag else {}
+        not_live = self.not_live(now_s)
         if diag is None:
-            if now_s - self.started_s > DIAGNOSTICS_STALE_S:
-                warnings.append(f"no diagnostics from {self.diagnostic_name}: is roll_node running"
-                                f"{' in ' + self.namespace if self.namespace.strip('/') else ''}?")
-        elif age is not None and age > DIAGNOSTICS_STALE_S:
-            warnings.append(f"no diagnostics from {self.diagnostic_name} for {age:.0f} s: has roll_node stopped?")
+            if now_s - self.started_s > DIAGNOSTICS_STALE_S or self.diag is not None:
+                warnings.append(str(not_live))
         elif diag["level"] != 0:
             warnings += [part for part in str(diag["message"]).split("; ") if part]
         warnings += [f"{topic}: {reason}" for topic, reason in sorted(self.decode_errors.items())]
-        alerts = self.alerts()
+        # Not live, the metrics shown are as old as the older of the last sample answered (a node
+        # without input republishes the same values) and the last metrics (a restarted node that
+        # has not published its own yet).
+        seen = [t for t in (self.samples_wall_s, self.metrics_wall_s) if t is not None]
+        last_s = min(seen) if seen else None
+        stale_for_s = max(0.0, now_s - last_s) if not_live is not None and last_s is not None else None
+        alerts = self.alerts(stale_for_s)
         level = diag["level"] if diag else None
         return {
             "node": self.diagnostic_name,
             "level": level,
-            "level_name": LEVEL_NAMES.get(level, str(level)) if level is not None else "NO DATA",
-            "message": diag["message"] if diag else "",
+            "level_name": LEVEL_NAMES.get(level, str(level)) if level is not None else "NO NODE",
+            "message": diag["message"] if diag else (not_live or ""),
+            "live": not_live is None,
+            "not_live": not_live,
             "diagnostics_age_s": age,
+            "samples_age_s": None if self.samples_wall_s is None else max(0.0, now_s - self.samples_wall_s),
+            "metrics_age_s": None if self.metrics_wall_s is None else max(0.0, now_s - self.metrics_wall_s),
             "input_rate_hz": _float(values.get(topics.DIAG_INPUT_RATE)),
             "tapped_imu_rate_hz": self._imu_rate.hz(now_s),
             "output_rate_hz": self._output_rate.hz(now_s),
@@ -342,8 +392,19 @@ class DashboardState:
             "alerts": alerts,
             "thresholds": {"a_w_m_s2": self.thresholds.a_w_m_s2, "vdv_m_s175": self.thresholds.vdv_m_s175},
             "units": {"input_rate_hz": "Hz", "tapped_imu_rate_hz": "Hz", "output_rate_hz": "Hz",
-                      "diagnostics_age_s": "s"},
+                      "diagnostics_age_s": "s", "samples_age_s": "s", "metrics_age_s": "s"},
         }
+
+
+def _psd_period_s(values: Mapping[str, str]) -> float:
+    """The node's spectra/metrics period [s] from its ``params.psd`` diagnostics value
+    (``... rate_hz=1 ...``); 1 s when it is not there."""
+    for part in str(values.get("params.psd", "")).split():
+        if part.startswith("rate_hz="):
+            rate_hz = _float(part[len("rate_hz="):])
+            if rate_hz is not None and rate_hz > 0:
+                return 1.0 / rate_hz
+    return 1.0
 
 
 def _log10(value: float) -> float | None:
@@ -385,6 +446,8 @@ def schema_of(channel: str) -> dict[str, Any]:
         title = "npts_roll.dashboard.Metrics"
     elif channel == STATUS_CHANNEL:
         props = {"level": number, "level_name": {"type": "string"}, "message": {"type": "string"},
+                 "live": {"type": "boolean"}, "not_live": {"type": ["string", "null"]},
+                 "samples_age_s": number, "metrics_age_s": number, "diagnostics_age_s": number,
                  "input_rate_hz": number, "warnings": {"type": "array", "items": {"type": "string"}},
                  "alerts": {"type": "array", "items": {"type": "string"}}}
         title = "npts_roll.dashboard.Status"

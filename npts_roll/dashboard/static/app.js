@@ -10,9 +10,16 @@
 const STRIP_S = 20;              // strip chart span [s]
 const REDRAW_MS = 200;           // charts redrawn at most 5 times a second (a tablet's CPU)
 const RECONNECT_MS = 2000;
+// The server sends dashboard/status at least once a second: this long without any message, the
+// link is taken as dead (a network that drops without closing the TCP connection, a tab that slept)
+// and the page reconnects on its own rather than wait for the browser to notice.
+const LINK_STALE_MS = 4000;
+const CONNECT_TIMEOUT_MS = 5000;  // a connection attempt that does not open in this long is retried
+const CHECK_MS = 500;             // how often the page checks that what it shows is live
 
 const dash = {                   // debug and test view of the page's state
-  connected: false, serverInfo: null, advertised: [], subscribed: {}, messages: {},
+  connected: false, openedMs: 0, statusMs: 0, live: false, notLive: "connecting", lastMessageMs: 0, lastLiveMs: 0, reconnects: 0,
+  serverInfo: null, advertised: [], subscribed: {}, messages: {},
   points: { strip: 0, psd: 0 }, stripSpan_s: 0, metrics: null, status: null, serverStatus: [], errors: [],
 };
 window.__dashboard = dash;
@@ -145,6 +152,9 @@ function onMetrics(m) {
   dash.metrics = m;
   const v = m.vertical || {};
   $("m-a_w").textContent = fmt(v.a_w_rms_m_s2);
+  const th = (config && config.thresholds) || {};
+  $("m-a_w").parentElement.classList.toggle("over", th.a_w_m_s2 != null && v.a_w_rms_m_s2 > th.a_w_m_s2);
+  $("m-vdv").parentElement.classList.toggle("over", th.vdv_m_s175 != null && v.vdv_m_s175 > th.vdv_m_s175);
   $("m-running_rms").textContent = fmt(v.running_rms_exp_m_s2);
   $("m-mtvv").textContent = fmt(v.mtvv_exp_m_s2);
   $("m-vdv").textContent = fmt(v.vdv_m_s175);
@@ -174,29 +184,61 @@ function onMetrics(m) {
 
 function onStatus(s) {
   dash.status = s;
+  dash.statusMs = Date.now();
   const level = $("level");
   level.textContent = s.level_name;
-  level.className = "pill " + ({ 0: "pill-ok", 1: "pill-warn", 2: "pill-err" }[s.level] || "pill-off");
+  level.className = "pill " + ({ 0: "pill-ok", 1: "pill-warn", 2: "pill-err" }[s.level] || "pill-err");
   $("s-input").textContent = s.input_rate_hz === null ? "–" : s.input_rate_hz.toFixed(0);
   $("s-output").textContent = s.output_rate_hz ? s.output_rate_hz.toFixed(0) : "0";
   $("s-answered").textContent = s.answered === null ? "–" : String(s.answered);
   $("s-keeps").textContent = s.keeps_up || "–";
   $("s-message").textContent = s.message ? `${s.node}: ${s.message}` : s.node;
+  checkLive();
+}
+
+function ago(ms) {
+  const s = Math.max(0, ms / 1000);
+  return s < 120 ? `${s.toFixed(0)} s` : s < 7200 ? `${(s / 60).toFixed(0)} min` : `${(s / 3600).toFixed(1)} h`;
+}
+
+// Live: connected, a message within LINK_STALE_MS, and the server's own verdict (the node reports,
+// answers samples and publishes its exposure). Anything else greys the numbers and says why.
+function checkLive() {
+  const now = Date.now(), s = dash.status;
+  let why = null;
+  const since = dash.lastLiveMs ? ` (live ${ago(now - dash.lastLiveMs)} ago)` : "";
+  if (!dash.connected) why = `not connected to the dashboard's WebSocket${since}; retrying`;
+  else if (now - dash.lastMessageMs > LINK_STALE_MS) why = `no data from the dashboard for ${ago(now - dash.lastMessageMs)}; reconnecting`;
+  else if (!s || dash.statusMs < dash.openedMs) why = "waiting for the node's status";
+  else if (now - dash.statusMs > LINK_STALE_MS) why = `no status from the dashboard for ${ago(now - dash.statusMs)}`;
+  else if (!s.live) why = s.not_live || "the node's data is not live";
+  dash.live = why === null;
+  dash.notLive = why;
+  if (dash.live) dash.lastLiveMs = now;
+  document.body.classList.toggle("stale", !dash.live);
   showBanner();
 }
+setInterval(checkLive, CHECK_MS);
+document.addEventListener("visibilitychange", () => { if (!document.hidden) { watchdog(); checkLive(); } });
 
 function showBanner() {
   const s = dash.status || { warnings: [], alerts: [] };
-  const lines = [...s.alerts.map((a) => ["alert", a]), ...s.warnings.map((w) => ["warn", w])];
-  if (!dash.connected) lines.unshift(["warn", "not connected to the dashboard's WebSocket; retrying"]);
-  const banner = $("banner");
-  banner.hidden = lines.length === 0;
-  banner.className = "banner" + (s.alerts.length ? " alert" : "");
-  $("banner-list").replaceChildren(...lines.map(([kind, text]) => {
-    const li = document.createElement("li");
-    li.textContent = (kind === "alert" ? "ALERT: " : "") + text;
-    return li;
-  }));
+  const item = (text) => { const li = document.createElement("li"); li.textContent = text; return li; };
+  $("alert-banner").hidden = s.alerts.length === 0;
+  $("alert-list").replaceChildren(...s.alerts.map(item));
+  document.body.classList.toggle("alerting", s.alerts.length > 0);
+  document.title = (s.alerts.length ? "ALERT · " : dash.live ? "" : "NOT LIVE · ") + "npts-roll dashboard";
+  $("stale-banner").hidden = dash.live;
+  if (!dash.live) {
+    $("stale-title").textContent = "NOT LIVE: " + dash.notLive;
+    $("stale-detail").textContent = dash.lastLiveMs
+      ? "The numbers below are the last ones received, greyed until live data returns."
+      : "No live data received yet.";
+  }
+  // The status's own warnings, less the not-live reason already shown above.
+  const warnings = s.warnings.filter((w) => w !== dash.notLive);
+  $("warn-banner").hidden = warnings.length === 0;
+  $("warn-list").replaceChildren(...warnings.map(item));
 }
 
 // --- Foxglove WebSocket client --------------------------------------------------------------------
@@ -213,20 +255,51 @@ function handlers() {
   return h;
 }
 
-function connect() {
+let socket = null, openTimer = null, attempt = 0;
+
+// (Re)connect: the config first (the dashboard may have restarted on another port), then the
+// WebSocket. A socket given up on (watchdog, timeout) has its handlers detached, so a late close
+// of it never schedules a second connection.
+async function connect() {
+  if (socket) abandon(socket);
+  const mine = ++attempt;
+  try {
+    const abort = new AbortController();
+    const timer = setTimeout(() => abort.abort(), CONNECT_TIMEOUT_MS);
+    const fresh = await (await fetch("config.json", { cache: "no-store", signal: abort.signal })).json();
+    clearTimeout(timer);
+    config = fresh;
+    dash.config = config;
+  } catch (err) {
+    if (mine !== attempt) return;
+    if (!config) { setPill("dashboard unreachable; retrying", "pill-err"); setTimeout(connect, RECONNECT_MS); return; }
+  }
+  if (mine !== attempt) return;   // a newer attempt started meanwhile
+  $("namespace").textContent = config.namespace ? `namespace ${config.namespace}` : "";
   const url = `ws://${location.hostname}:${config.foxglove_port}`;
   $("ws-url").textContent = url;
   const ws = new WebSocket(url, [config.subprotocol]);
+  socket = ws;
   ws.binaryType = "arraybuffer";
   const subs = {};              // subscription id -> handler
   const decoder = new TextDecoder();
   const wanted = handlers();
-  ws.onopen = () => { dash.connected = true; setPill("connected", "pill-ok"); showBanner(); };
+  openTimer = setTimeout(() => { if (ws === socket && ws.readyState !== WebSocket.OPEN) reconnectNow(); },
+                         CONNECT_TIMEOUT_MS);
+  ws.onopen = () => {
+    clearTimeout(openTimer);
+    dash.connected = true; dash.lastMessageMs = dash.openedMs = Date.now();
+    setPill("connected", "pill-ok"); checkLive();
+  };
   ws.onclose = () => {
-    dash.connected = false; setPill("disconnected", "pill-err"); showBanner();
+    if (ws !== socket) return;
+    socket = null;
+    clearTimeout(openTimer);
+    dash.connected = false; setPill("disconnected", "pill-err"); checkLive();
     setTimeout(connect, RECONNECT_MS);
   };
   ws.onmessage = (ev) => {
+    dash.lastMessageMs = Date.now();
     try {
       if (typeof ev.data === "string") return onControl(ws, JSON.parse(ev.data), subs, wanted);
       const view = new DataView(ev.data);
@@ -242,6 +315,26 @@ function connect() {
     }
   };
 }
+
+function abandon(ws) {
+  ws.onopen = ws.onclose = ws.onmessage = null;
+  try { ws.close(); } catch (err) { /* already closed */ }
+  if (ws === socket) socket = null;
+  clearTimeout(openTimer);
+}
+
+function reconnectNow() {
+  if (socket) abandon(socket);
+  dash.connected = false; dash.reconnects++;
+  setPill("reconnecting", "pill-err"); checkLive();
+  connect();
+}
+
+// A connection that delivers nothing for LINK_STALE_MS is dead whatever the browser thinks.
+function watchdog() {
+  if (dash.connected && Date.now() - dash.lastMessageMs > LINK_STALE_MS) reconnectNow();
+}
+setInterval(watchdog, 1000);
 
 function onControl(ws, msg, subs, wanted) {
   if (msg.op === "serverInfo") {
@@ -274,11 +367,9 @@ function setPill(text, cls) {
 
 async function start() {
   makeCharts();
-  config = await (await fetch("config.json", { cache: "no-store" })).json();
-  dash.config = config;
-  $("namespace").textContent = config.namespace ? `namespace ${config.namespace}` : "";
   onMetrics({ vertical: {}, lateral: {} });
-  connect();
+  checkLive();
+  await connect();
 }
 
 start().catch((err) => { dash.errors.push(String(err)); setPill("failed: " + err, "pill-err"); });

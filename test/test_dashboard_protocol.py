@@ -23,7 +23,7 @@ import pytest
 from websockets.sync.client import ClientConnection, connect
 
 from npts_roll.dashboard.server import Dashboard
-from npts_roll.dashboard.views import Thresholds
+from npts_roll.dashboard.views import DashboardState, Thresholds
 from npts_roll.io import topics
 from npts_roll.io.cdr import (
     decode_message,
@@ -317,3 +317,77 @@ def test_a_port_in_use_is_a_one_line_error_naming_the_option() -> None:
         d2 = Dashboard(host="127.0.0.1", port=port, foxglove_port=0)
         with pytest.raises(OutputError, match=f"--port {port}"):
             d2.start()
+
+
+# --- what the status says when the numbers are not live ------------------------------------------
+
+RUNNING = {"input_rate_hz": "500.0", "received": "5000", "answered": "5000", "keeps_up": "true",
+           "params.psd": "nperseg=1000 noverlap=500 nfft=1024 n_segments=30 window=hamming rate_hz=1 imu_rate_hz=estimate"}
+
+
+def _fed_state(t0_ns: int) -> DashboardState:
+    """A state that has seen a running node at ``t0_ns``: diagnostics OK at 500 Hz, a patient
+    sample, and metrics with a_w 0.5 m/s^2 (above the 0.35 m/s^2 threshold)."""
+    state = DashboardState(NS, Thresholds(a_w_m_s2=0.35))
+    [sample] = encode_accel_stamped_batch(np.array([T0_NS]), "patient", np.array([[0.0, 0.0, 1.0]]), np.zeros((1, 3)))
+    names = topics.metrics_names()
+    values = np.full(len(names), np.nan)
+    values[names.index("vertical.a_w_rms_m_s2")] = 0.5
+    state.on_message("/diagnostics", topics.DIAGNOSTICS_TYPE,
+                     diagnostics("amb_7/roll_node: pipeline", 0, "running at 500 Hz", RUNNING), t0_ns)
+    state.on_message("/amb_7/patient/accel", topics.ACCEL_TYPE, sample, t0_ns)
+    state.on_message("/amb_7/vibration/patient", topics.METRICS_TYPE, joint_state(names, values), t0_ns)
+    return state
+
+
+def test_a_running_node_is_live() -> None:
+    status = _fed_state(T0_NS).status(T0_NS / 1e9 + 0.5)
+    assert (status["live"], status["not_live"], status["level_name"]) == (True, None, "OK")
+    assert status["input_rate_hz"] == 500.0
+    assert status["alerts"] == ["patient vertical a_w 0.5 m/s^2 is above the alert threshold 0.35 m/s^2"]
+
+
+def test_a_node_gone_quiet_passes_on_none_of_its_last_status_as_current() -> None:
+    status = _fed_state(T0_NS).status(T0_NS / 1e9 + 10.0)
+    # Not the last "OK, 500 Hz, keeps up" of a node that stopped 10 s ago.
+    assert status["level"] is None and status["level_name"] == "NO NODE"
+    assert status["input_rate_hz"] is None and status["answered"] is None and status["keeps_up"] is None
+    assert status["live"] is False and "has roll_node stopped?" in status["not_live"]
+    assert status["warnings"] == [status["not_live"]]
+    # The alert stays (the exposure was above the threshold) and says its value is 10 s old.
+    assert status["alerts"] == ["patient vertical a_w 0.5 m/s^2 is above the alert threshold 0.35 m/s^2 "
+                                "(last value, 10 s old: not live)"]
+
+
+def test_a_node_without_input_is_not_live_though_it_reports_and_republishes_its_metrics() -> None:
+    state = _fed_state(T0_NS)
+    later_ns = T0_NS + 5_000_000_000
+    names = topics.metrics_names()
+    values = np.full(len(names), np.nan)
+    values[names.index("vertical.a_w_rms_m_s2")] = 0.5
+    # The node still reports each second and republishes the same metrics; no sample since T0.
+    state.on_message("/diagnostics", topics.DIAGNOSTICS_TYPE,
+                     diagnostics("amb_7/roll_node: pipeline", 1, "no input for 5.0 s", RUNNING), later_ns)
+    state.on_message("/amb_7/vibration/patient", topics.METRICS_TYPE, joint_state(names, values), later_ns)
+    status = state.status(later_ns / 1e9 + 0.2)
+    assert status["live"] is False and status["not_live"] == "no samples answered for 5 s (no input on floor/imu?)"
+    assert status["level_name"] == "WARN" and status["warnings"] == ["no input for 5.0 s"]
+    assert status["alerts"][0].endswith("(last value, 5 s old: not live)")
+
+
+def test_metrics_older_than_three_of_their_periods_are_not_live() -> None:
+    state = _fed_state(T0_NS)
+    [sample] = encode_accel_stamped_batch(np.array([T0_NS + 4_000_000_000]), "patient", np.array([[0.0, 0.0, 1.0]]),
+                                          np.zeros((1, 3)))
+    later_ns = T0_NS + 4_000_000_000
+    # A node that answers samples (restarted, say) but has published no metrics for 4 s (period 1 s).
+    state.on_message("/diagnostics", topics.DIAGNOSTICS_TYPE,
+                     diagnostics("amb_7/roll_node: pipeline", 0, "running at 500 Hz", RUNNING), later_ns)
+    state.on_message("/amb_7/patient/accel", topics.ACCEL_TYPE, sample, later_ns)
+    status = state.status(later_ns / 1e9)
+    assert status["live"] is False and status["not_live"] == "no exposure metrics for 4 s"
+    assert status["alerts"][0].endswith("(last value, 4 s old: not live)")
+    slow = dict(RUNNING, **{"params.psd": "nperseg=1000 rate_hz=0.2"})  # one every 5 s: 4 s is on time
+    state.on_message("/diagnostics", topics.DIAGNOSTICS_TYPE,
+                     diagnostics("amb_7/roll_node: pipeline", 0, "running at 500 Hz", slow), later_ns)
+    assert state.status(later_ns / 1e9)["live"] is True

@@ -225,6 +225,7 @@ function showBanner() {
   const s = dash.status || { warnings: [], alerts: [] };
   const item = (text) => { const li = document.createElement("li"); li.textContent = text; return li; };
   $("alert-banner").hidden = s.alerts.length === 0;
+  $("alert-title").textContent = "⚠ ALERT: patient exposure above the threshold" + (dash.live ? "" : " (last known, not live)");
   $("alert-list").replaceChildren(...s.alerts.map(item));
   document.body.classList.toggle("alerting", s.alerts.length > 0);
   document.title = (s.alerts.length ? "ALERT · " : dash.live ? "" : "NOT LIVE · ") + "npts-roll dashboard";

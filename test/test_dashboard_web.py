@@ -13,6 +13,7 @@ import json
 import math
 import re
 import socket
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -135,6 +136,21 @@ def test_units_come_from_the_names(name: str, unit: str) -> None:
 def test_a_threshold_must_be_a_positive_number(value: float) -> None:
     with pytest.raises(ParameterError, match="--alert-a-w must be a positive number"):
         Thresholds(a_w_m_s2=value)
+
+
+def test_a_client_that_sends_nothing_is_dropped_and_holds_no_thread(server: StaticServer) -> None:
+    from npts_roll.dashboard.web import IDLE_TIMEOUT_S
+
+    idle = [socket.create_connection(("127.0.0.1", server.port), timeout=60) for _ in range(20)]
+    try:
+        t0 = time.monotonic()
+        assert idle[0].recv(1) == b""  # closed by the server, not by our timeout
+        assert time.monotonic() - t0 < 60 and IDLE_TIMEOUT_S < 60
+        # Others are still served meanwhile.
+        assert get(server, "/").status == 200
+    finally:
+        for sock in idle:
+            sock.close()
 
 
 # --- the Foxglove layout in the repo -------------------------------------------------------------

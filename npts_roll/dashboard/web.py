@@ -21,6 +21,9 @@ from urllib.parse import urlsplit
 
 from ..core.errors import OutputError
 
+#: A connection silent this long is closed [s].
+IDLE_TIMEOUT_S: Final = 10.0
+
 CONTENT_TYPES: Final[Mapping[str, str]] = {
     ".html": "text/html; charset=utf-8",
     ".js": "text/javascript; charset=utf-8",
@@ -67,6 +70,10 @@ class StaticServer:
         class Handler(BaseHTTPRequestHandler):
             server_version = "npts-roll-dashboard"
             sys_version = ""
+            # A socket timeout per connection (socketserver.StreamRequestHandler.timeout): a client
+            # that connects and sends nothing, or stops half-way (a tablet out of range), is dropped
+            # instead of holding a thread of the server for ever.
+            timeout = IDLE_TIMEOUT_S
 
             def do_GET(self) -> None:
                 self._answer(body=True)

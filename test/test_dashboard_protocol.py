@@ -391,3 +391,19 @@ def test_metrics_older_than_three_of_their_periods_are_not_live() -> None:
     state.on_message("/diagnostics", topics.DIAGNOSTICS_TYPE,
                      diagnostics("amb_7/roll_node: pipeline", 0, "running at 500 Hz", slow), later_ns)
     assert state.status(later_ns / 1e9)["live"] is True
+
+
+def test_the_output_rate_of_samples_taken_in_bursts_is_their_rate() -> None:
+    # 500 Hz taken as the tap takes them: 5 at a time every 10 ms (one receive time per burst).
+    state = DashboardState(NS)
+    n = 1500
+    stamps = T0_NS + np.arange(n, dtype=np.int64) * 2_000_000
+    samples = encode_accel_stamped_batch(stamps, "patient", np.zeros((n, 3)), np.zeros((n, 3)))
+    t0_ns = 1_800_000_000_000_000_000
+    for i, raw in enumerate(samples):
+        state.on_message(f"{NS}/patient/accel", topics.ACCEL_TYPE, raw, t0_ns + (i // 5) * 10_000_000)
+    last_s = (t0_ns + ((n - 1) // 5) * 10_000_000) / 1e9
+    assert state.status(last_s + 0.005)["output_rate_hz"] == pytest.approx(500.0, rel=0.005)
+    # Stopped: the rate falls to nothing over the window, not a last 500 Hz.
+    assert state.status(last_s + 1.0)["output_rate_hz"] == pytest.approx(250.0, rel=0.02)
+    assert state.status(last_s + 2.5)["output_rate_hz"] == 0.0

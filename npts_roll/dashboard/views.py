@@ -25,8 +25,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Final
 
 from ..core.errors import NptsRollError, ParameterError
@@ -145,19 +146,37 @@ class Envelope:
 
 @dataclass
 class _Rate:
-    """Messages per second of wall time over the last few seconds."""
+    """Messages per second of wall time over the last few seconds.
 
-    window_s: float = 2.0
-    times: list[float] = field(default_factory=list)
+    Counted over the window rather than from the first to the last arrival in it: the messages
+    come in bursts (the tap takes what queued every 10 ms), which read a 500 Hz node as up to
+    507 Hz, and a stopped one kept its last rate until the window held one message. After a stop
+    the rate falls to 0 over the window.
+    """
+
+    def __init__(self, window_s: float = 2.0) -> None:
+        self.window_s = window_s
+        self.times: deque[float] = deque()
+        self.first_s: float | None = None
 
     def add(self, now_s: float) -> None:
+        if self.first_s is None:
+            self.first_s = now_s
         self.times.append(now_s)
+        self._cut(now_s)
+
+    def _cut(self, now_s: float) -> None:
         cut = now_s - self.window_s
-        if self.times[0] < cut:
-            self.times = [t for t in self.times if t >= cut]
+        while self.times and self.times[0] < cut:
+            self.times.popleft()
 
     def hz(self, now_s: float) -> float:
-        t = [x for x in self.times if x >= now_s - self.window_s]
+        self._cut(now_s)
+        if self.first_s is None or not self.times:
+            return 0.0
+        if now_s - self.first_s >= self.window_s:
+            return len(self.times) / self.window_s
+        t = self.times
         return (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 and t[-1] > t[0] else 0.0
 
 

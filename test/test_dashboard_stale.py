@@ -154,6 +154,7 @@ def _state(page: Any) -> dict[str, Any]:
     return page.evaluate("""() => { const d = window.__dashboard;
         return {live: d.live, notLive: d.notLive, reconnects: d.reconnects, connected: d.connected,
                 stale: document.body.classList.contains('stale'),
+                linkDown: document.body.classList.contains('link-down'),
                 staleShown: !document.getElementById('stale-banner').hidden,
                 staleText: document.getElementById('stale-banner').innerText,
                 alertShown: !document.getElementById('alert-banner').hidden,
@@ -196,6 +197,7 @@ def test_the_page_says_not_live_when_the_imu_stops_or_the_link_goes_silent(
             seen_s = {"IMU stopped": time.monotonic() - t0}
             assert no_input["stale"] and no_input["staleShown"]
             assert "NOT LIVE: no samples answered" in no_input["staleText"]
+            assert no_input["linkDown"] is False and no_input["level"] == "WARN"  # the node's level is current
             assert "not live" in no_input["alertText"]  # the alert stays, marked as an old value
             page.screenshot(path=str(tmp_path / "no_input.png"), full_page=True)
             feeder.samples.set()
@@ -210,6 +212,7 @@ def test_the_page_says_not_live_when_the_imu_stops_or_the_link_goes_silent(
             assert silent["stale"] and silent["staleShown"]
             assert "dashboard" in silent["notLive"], silent["notLive"]  # the link, not the node
             assert "last known, not live" in silent["alertText"]
+            assert silent["linkDown"] is True  # the level shown is an old one, and marked so
             silent = _until(page, "d.reconnects >= 1", 30)
             page.screenshot(path=str(tmp_path / "link_silent.png"), full_page=True)
             relay.silent.clear()

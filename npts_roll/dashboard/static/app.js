@@ -192,7 +192,7 @@ function onStatus(s) {
   $("s-output").textContent = s.output_rate_hz ? s.output_rate_hz.toFixed(0) : "0";
   $("s-answered").textContent = s.answered === null ? "–" : String(s.answered);
   $("s-keeps").textContent = s.keeps_up || "–";
-  $("s-message").textContent = s.message ? `${s.node}: ${s.message}` : s.node;
+  $("s-message").textContent = s.level === null ? s.message || s.node : s.message ? `${s.node}: ${s.message}` : s.node;
   checkLive();
 }
 
@@ -211,7 +211,9 @@ function checkLive() {
   else if (now - dash.lastMessageMs > LINK_STALE_MS) why = `no data from the dashboard for ${ago(now - dash.lastMessageMs)}; reconnecting`;
   else if (!s || dash.statusMs < dash.openedMs) why = "waiting for the node's status";
   else if (now - dash.statusMs > LINK_STALE_MS) why = `no status from the dashboard for ${ago(now - dash.statusMs)}`;
-  else if (!s.live) why = s.not_live || "the node's data is not live";
+  // Not live for want of a current status: even the node's level shown is an old one.
+  document.body.classList.toggle("link-down", why !== null);
+  if (why === null && !s.live) why = s.not_live || "the node's data is not live";
   dash.live = why === null;
   dash.notLive = why;
   if (dash.live) dash.lastLiveMs = now;

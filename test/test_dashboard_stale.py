@@ -217,6 +217,8 @@ def test_the_page_says_not_live_when_the_imu_stops_or_the_link_goes_silent(
             page.screenshot(path=str(tmp_path / "link_silent.png"), full_page=True)
             relay.silent.clear()
             back = _until(page, "d.live === true && d.connected", 60)
+            advertised = page.evaluate("() => window.__dashboard.advertised")
+            assert len(advertised) == len(set(advertised)) == len(d.raw_topics()) + 7  # not once per connection
             assert back["stale"] is False and back["staleShown"] is False and float(back["a_w"]) == A_W_M_S2
         finally:
             browser.close()

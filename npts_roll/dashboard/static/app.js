@@ -291,6 +291,7 @@ async function connect() {
                          CONNECT_TIMEOUT_MS);
   ws.onopen = () => {
     clearTimeout(openTimer);
+    dash.advertised = [];       // this connection's channels only: a page left open reconnects for days
     dash.connected = true; dash.lastMessageMs = dash.openedMs = Date.now();
     setPill("connected", "pill-ok"); checkLive();
   };
@@ -359,6 +360,7 @@ function onControl(ws, msg, subs, wanted) {
     for (const [id, s] of Object.entries(subs)) if (msg.channelIds.includes(s.channelId)) delete subs[id];
   } else if (msg.op === "status") {
     dash.serverStatus.push(msg.message);
+    if (dash.serverStatus.length > 20) dash.serverStatus.shift();
   }
 }
 

@@ -26,14 +26,12 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from dashboard_messages import CHROMIUM, CHROMIUM_ARGS
 from ros_harness import REPO, Harness, NodeProcess, node_command
 
 from npts_roll.io import topics
 from npts_roll.io.cdr import decode_message
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-                 "--disable-sync", "--no-first-run", "--disable-quic"]
 #: Low enough that the bundled road's patient exposure crosses it: the alert banner must show.
 ALERT_A_W_M_S2 = 0.01
 READY = re.compile(r"page http://localhost:(\d+)/ ; Foxglove ws://localhost:(\d+)")

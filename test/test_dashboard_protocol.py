@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from dashboard_messages import RUNNING, T0_NS, diagnostics, joint_state
 from websockets.sync.client import ClientConnection, connect
 
 from npts_roll.dashboard.server import Dashboard
@@ -29,11 +30,9 @@ from npts_roll.io.cdr import (
     decode_message,
     encode_accel_stamped_batch,
     encode_float64_multiarray,
-    encode_message,
 )
 
 NS = "/amb_7"
-T0_NS = 1_700_000_000_000_000_000  # a multiple of 20 ms: the envelope's blocks start with it
 SUBPROTOCOL = "foxglove.sdk.v1"
 #: Every topic of the node's contract under NS, and its type (docs/topics.md), written out.
 CONTRACT = {
@@ -96,30 +95,6 @@ def subscribe_all(ws: ClientConnection) -> dict[int, str]:
     subs = {i + 1: ch for i, ch in enumerate(channels)}
     ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": i, "channelId": ch["id"]} for i, ch in subs.items()]}))
     return {i: ch["topic"] for i, ch in subs.items()}
-
-
-def diagnostics(name: str, level: int, message: str, values: dict[str, str]) -> bytes:
-    from rosbags.typesys.stores.ros2_jazzy import builtin_interfaces__msg__Time as Time
-    from rosbags.typesys.stores.ros2_jazzy import diagnostic_msgs__msg__DiagnosticArray as Array
-    from rosbags.typesys.stores.ros2_jazzy import diagnostic_msgs__msg__DiagnosticStatus as Status
-    from rosbags.typesys.stores.ros2_jazzy import diagnostic_msgs__msg__KeyValue as KeyValue
-    from rosbags.typesys.stores.ros2_jazzy import std_msgs__msg__Header as Header
-
-    msg = Array(header=Header(stamp=Time(sec=1, nanosec=0), frame_id=""), status=[
-        Status(level=level, name=name, message=message, hardware_id="floor_imu",
-               values=[KeyValue(key=k, value=v) for k, v in values.items()])])
-    return encode_message(msg, topics.DIAGNOSTICS_TYPE)
-
-
-def joint_state(names: list[str], position: np.ndarray) -> bytes:
-    """A named array as the node publishes ``vibration/patient``: velocity and effort empty."""
-    from rosbags.typesys.stores.ros2_jazzy import builtin_interfaces__msg__Time as Time
-    from rosbags.typesys.stores.ros2_jazzy import sensor_msgs__msg__JointState as JointState
-    from rosbags.typesys.stores.ros2_jazzy import std_msgs__msg__Header as Header
-
-    msg = JointState(header=Header(stamp=Time(sec=1_700_000_000, nanosec=0), frame_id=""), name=names,
-                     position=position, velocity=np.zeros(0), effort=np.zeros(0))
-    return encode_message(msg, topics.METRICS_TYPE)
 
 
 def wait_subscribed(d: Dashboard, ws: ClientConnection, subs: dict[int, str]) -> None:
@@ -321,8 +296,6 @@ def test_a_port_in_use_is_a_one_line_error_naming_the_option() -> None:
 
 # --- what the status says when the numbers are not live ------------------------------------------
 
-RUNNING = {"input_rate_hz": "500.0", "received": "5000", "answered": "5000", "keeps_up": "true",
-           "params.psd": "nperseg=1000 noverlap=500 nfft=1024 n_segments=30 window=hamming rate_hz=1 imu_rate_hz=estimate"}
 
 
 def _fed_state(t0_ns: int) -> DashboardState:

@@ -18,8 +18,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from test_dashboard_live import CHROMIUM, CHROMIUM_ARGS
-from test_dashboard_protocol import RUNNING, T0_NS, diagnostics, joint_state
+from dashboard_messages import CHROMIUM, CHROMIUM_ARGS, RUNNING, T0_NS, diagnostics, joint_state
 
 from npts_roll.dashboard.server import Dashboard
 from npts_roll.dashboard.views import Thresholds

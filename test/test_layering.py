@@ -136,3 +136,13 @@ def test_the_node_module_does_import_rclpy() -> None:
     out = subprocess.run([sys.executable, "-c", "import sys, npts_roll.ros.node; assert 'rclpy' in sys.modules"],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
+
+
+def test_no_test_file_imports_another() -> None:
+    # Shared test code lives in modules of its own (conftest.py, ros_harness.py, ...), so that a
+    # test file can be read, run and changed alone.
+    tests = Path(__file__).resolve().parent
+    own = {p.stem for p in tests.glob("test_*.py")}
+    wrong = sorted(f"{path.name} -> {target}" for path in tests.glob("*.py")
+                   for target in _imports(path.stem, path) if target.split(".")[0] in own)
+    assert not wrong, "test files importing test files:\n" + "\n".join(wrong)

@@ -1,0 +1,48 @@
+"""Messages and settings the dashboard tests share: node-like CDR payloads and the browser to drive.
+
+A module of its own (as ``ros_harness.py``), so that no test file imports another.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from npts_roll.io import topics
+from npts_roll.io.cdr import encode_message
+
+#: Debian's Chromium (playwright's own browser download cannot work here), started as a root,
+#: offline browser must be: no sandbox, and no background networking to hosts it cannot reach.
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync", "--no-first-run", "--disable-quic"]
+
+T0_NS = 1_700_000_000_000_000_000  # a multiple of 20 ms: the envelope's blocks start with it
+#: diagnostics values of a node running at 500 Hz and keeping up.
+RUNNING = {"input_rate_hz": "500.0", "received": "5000", "answered": "5000", "keeps_up": "true",
+           "params.psd": "nperseg=1000 noverlap=500 nfft=1024 n_segments=30 window=hamming rate_hz=1 imu_rate_hz=estimate"}
+
+
+def diagnostics(name: str, level: int, message: str, values: dict[str, str]) -> bytes:
+    from rosbags.typesys.stores.ros2_jazzy import builtin_interfaces__msg__Time as Time
+    from rosbags.typesys.stores.ros2_jazzy import diagnostic_msgs__msg__DiagnosticArray as Array
+    from rosbags.typesys.stores.ros2_jazzy import diagnostic_msgs__msg__DiagnosticStatus as Status
+    from rosbags.typesys.stores.ros2_jazzy import diagnostic_msgs__msg__KeyValue as KeyValue
+    from rosbags.typesys.stores.ros2_jazzy import std_msgs__msg__Header as Header
+
+    msg = Array(header=Header(stamp=Time(sec=1, nanosec=0), frame_id=""), status=[
+        Status(level=level, name=name, message=message, hardware_id="floor_imu",
+               values=[KeyValue(key=k, value=v) for k, v in values.items()])])
+    return encode_message(msg, topics.DIAGNOSTICS_TYPE)
+
+
+def joint_state(names: list[str], position: np.ndarray) -> bytes:
+    """A named array as the node publishes ``vibration/patient``: velocity and effort empty."""
+    from rosbags.typesys.stores.ros2_jazzy import builtin_interfaces__msg__Time as Time
+    from rosbags.typesys.stores.ros2_jazzy import sensor_msgs__msg__JointState as JointState
+    from rosbags.typesys.stores.ros2_jazzy import std_msgs__msg__Header as Header
+
+    msg = JointState(header=Header(stamp=Time(sec=1_700_000_000, nanosec=0), frame_id=""), name=names,
+                     position=position, velocity=np.zeros(0), effort=np.zeros(0))
+    return encode_message(msg, topics.METRICS_TYPE)

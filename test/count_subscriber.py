@@ -3,7 +3,8 @@
 ``python count_subscriber.py TOPIC TYPE EXPECTED TIMEOUT_S`` prints ``ready`` once subscribed,
 ``receiving`` on the first message, then, when EXPECTED messages arrived or TIMEOUT_S passed
 without a new one, a JSON line with the
-count and the header stamps (ns) it got (and, for Imu, the z specific force of each).
+count and the header stamps (ns) it got (and, for Imu, the z specific force of each), before it
+tears its node down.
 """
 
 from __future__ import annotations
@@ -48,10 +49,12 @@ def main() -> int:
                 break
             if not started and time.monotonic() - last[0] > 120:
                 break
+        # The count first: what arrived is the answer, whatever the middleware's teardown does
+        # (the test ends a teardown that hangs; its answer is already out).
+        print(json.dumps({"count": len(stamps), "stamps": stamps, "z": values}), flush=True)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
-    print(json.dumps({"count": len(stamps), "stamps": stamps, "z": values}), flush=True)
     return 0
 
 

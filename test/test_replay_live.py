@@ -99,8 +99,15 @@ def _start_subscriber(topic: str, msgtype: str, expected: int, idle_s: float = 5
 def _finish(sub: subprocess.Popen[str]) -> dict[str, object]:
     import json
 
-    out, err = sub.communicate(timeout=120)
-    assert sub.returncode == 0, err
+    try:
+        out, err = sub.communicate(timeout=120)
+        assert sub.returncode == 0, err
+    except subprocess.TimeoutExpired:
+        # Seen once on a loaded machine: the subscriber had its count out and hung in rclpy's
+        # teardown. The count is what these tests check; a subscriber that never gave one fails.
+        sub.kill()
+        out, err = sub.communicate()
+        assert out.strip().splitlines()[-1].startswith("{"), f"the subscriber gave no count: {out!r} {err!r}"
     return json.loads(out.strip().splitlines()[-1])  # type: ignore[no-any-return]
 
 

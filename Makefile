@@ -38,6 +38,7 @@ demo: venv
 	@echo "  $(VENV)/bin/npts-roll node --ros-args -p imu_qos_reliability:=reliable"
 	@echo "  $(VENV)/bin/npts-roll replay bags/arterial_small --topics /floor/imu"
 	@echo "and watch it with: $(VENV)/bin/npts-roll monitor"
+	@echo "or in a browser and Foxglove: $(VENV)/bin/npts-roll dashboard   (http://localhost:8080/, ws://localhost:8765)"
 
 bench: venv
 	ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-63} $(PY) bench/run_all.py

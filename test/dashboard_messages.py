@@ -5,9 +5,11 @@ A module of its own (as ``ros_harness.py``), so that no test file imports anothe
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from npts_roll.io import topics
 from npts_roll.io.cdr import encode_message
@@ -17,6 +19,15 @@ from npts_roll.io.cdr import encode_message
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
                  "--disable-sync", "--no-first-run", "--disable-quic"]
+
+
+def require_chromium() -> None:
+    """Fail without the browser (CI installs it, so a browser test must not quietly skip there);
+    skip only when ``NPTS_ROLL_SKIP_BROWSER=1`` says so on a machine that cannot have one."""
+    if not CHROMIUM.exists():
+        if os.environ.get("NPTS_ROLL_SKIP_BROWSER") == "1":
+            pytest.skip("NPTS_ROLL_SKIP_BROWSER=1 and no /usr/bin/chromium")
+        pytest.fail("no /usr/bin/chromium: `apt-get install chromium` (CI does), or NPTS_ROLL_SKIP_BROWSER=1")
 
 T0_NS = 1_700_000_000_000_000_000  # a multiple of 20 ms: the envelope's blocks start with it
 #: diagnostics values of a node running at 500 Hz and keeping up.

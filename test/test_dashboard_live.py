@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from dashboard_messages import CHROMIUM, CHROMIUM_ARGS
+from dashboard_messages import CHROMIUM, CHROMIUM_ARGS, require_chromium
 from ros_harness import REPO, Harness, NodeProcess, node_command
 
 from npts_roll.io import topics
@@ -78,10 +78,7 @@ def live() -> Iterator[Live]:
 
 
 def test_the_page_draws_the_live_node(live: Live, tmp_path: Path) -> None:
-    if not CHROMIUM.exists():
-        if os.environ.get("NPTS_ROLL_SKIP_BROWSER") == "1":
-            pytest.skip("NPTS_ROLL_SKIP_BROWSER=1 and no /usr/bin/chromium")
-        pytest.fail("no /usr/bin/chromium: `apt-get install chromium` (CI does), or NPTS_ROLL_SKIP_BROWSER=1")
+    require_chromium()
     from playwright.sync_api import sync_playwright
 
     problems: list[str] = []

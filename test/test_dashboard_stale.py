@@ -8,7 +8,6 @@ tablet does when it drops: the browser's WebSocket then stays "open" and hears n
 
 from __future__ import annotations
 
-import os
 import socket
 import threading
 import time
@@ -18,7 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from dashboard_messages import CHROMIUM, CHROMIUM_ARGS, RUNNING, T0_NS, diagnostics, joint_state
+from dashboard_messages import CHROMIUM, CHROMIUM_ARGS, RUNNING, T0_NS, diagnostics, joint_state, require_chromium
 
 from npts_roll.dashboard.server import Dashboard
 from npts_roll.dashboard.views import Thresholds
@@ -170,10 +169,7 @@ def _until(page: Any, condition: str, timeout_s: float) -> dict[str, Any]:
 
 def test_the_page_says_not_live_when_the_imu_stops_or_the_link_goes_silent(
         served: tuple[Dashboard, Feeder, Relay], tmp_path: Path) -> None:
-    if not CHROMIUM.exists():
-        if os.environ.get("NPTS_ROLL_SKIP_BROWSER") == "1":
-            pytest.skip("NPTS_ROLL_SKIP_BROWSER=1 and no /usr/bin/chromium")
-        pytest.fail("no /usr/bin/chromium: `apt-get install chromium` (CI does), or NPTS_ROLL_SKIP_BROWSER=1")
+    require_chromium()
     from playwright.sync_api import sync_playwright
 
     d, feeder, relay = served

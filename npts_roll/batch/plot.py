@@ -17,6 +17,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..analysis.iso2631 import ISO_BAND_HZ
+from ..analysis.monitoring import SPECTRA
+from ..tools.replay import psd_csv_column, read_psd_csv
 from .task import OK
 
 if TYPE_CHECKING:
@@ -25,7 +27,7 @@ if TYPE_CHECKING:
 #: Marker colour per health zone (ISO 2631-1 Annex B: below, within, above the caution zone).
 ZONE_COLOURS = {"below": "tab:green", "caution": "tab:orange", "above": "tab:red"}
 #: psd.csv's column of the patient's vertical PSD.
-PATIENT_PSD_COLUMN = "patient_vertical_(m/s^2)^2/Hz"
+PATIENT_PSD_COLUMN = psd_csv_column("patient_vertical", SPECTRA["patient_vertical"][1])
 #: Frequency axis of the PSD panel, as the report's [Hz].
 FMAX_HZ = 40.0
 #: At most this many entries in a legend; more recordings are drawn but not listed.
@@ -44,13 +46,10 @@ MAX_NOTES = 12
 
 def _patient_psd(psd_csv: Path) -> tuple[np.ndarray, np.ndarray] | None:
     try:
-        header = psd_csv.read_text().split("\n", 1)[0].split(",")
-        if PATIENT_PSD_COLUMN not in header:
-            return None
-        data = np.loadtxt(psd_csv, delimiter=",", skiprows=1, ndmin=2)
+        psd = read_psd_csv(psd_csv)
     except (OSError, ValueError):
         return None
-    return data[:, 0], data[:, header.index(PATIENT_PSD_COLUMN)]
+    return (psd["frequency_hz"], psd[PATIENT_PSD_COLUMN]) if PATIENT_PSD_COLUMN in psd else None
 
 
 def plot_campaign(path: Path, rows: Sequence[Mapping[str, Any]], out_dir: Path, *, label: str | None = None) -> Path:

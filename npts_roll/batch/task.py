@@ -37,7 +37,7 @@ from ..analysis.monitoring import SPECTRA
 from ..core.errors import NptsRollError
 from ..io.csvio import CsvOptions
 from ..tools.fit import fit_bag
-from ..tools.replay import NPTS_TOPIC, PATIENT_TOPIC, offline
+from ..tools.replay import NPTS_TOPIC, PATIENT_TOPIC, offline, psd_csv_column, read_psd_csv
 from ..tools.settings import Settings
 
 #: The file of a recording's directory that marks it complete and holds its row.
@@ -183,23 +183,23 @@ def unit_name(units: str) -> str:
     return _UNIT_NAMES.get(units) or "".join(c if c.isalnum() else "_" for c in units).strip("_").lower()
 
 
-def psd_peaks(psd_csv: Path, peaks_hz: Mapping[str, Any], *, prefix: str = "") -> dict[str, Any]:
-    """Frequency and value of each spectrum's peak: the frequency summary.json gives, the value psd.csv holds there.
+def psd_peaks(psd: Mapping[str, np.ndarray], peaks_hz: Mapping[str, Any], *, measured: bool = False) -> dict[str, Any]:
+    """Frequency and value of each spectrum's peak: the frequency summary.json gives, the value
+    psd.csv (``psd``, :func:`~npts_roll.tools.replay.read_psd_csv`) holds there.
 
     A spectrum left out of psd.csv (its input channel not measured) has neither.
     """
-    header = psd_csv.read_text().split("\n", 1)[0].split(",")
-    data = np.loadtxt(psd_csv, delimiter=",", skiprows=1, ndmin=2)
+    prefix = "measured_" if measured else ""
     out: dict[str, Any] = {}
     for key in PSD_KEYS:
         if key not in peaks_hz:
             continue
         units = SPECTRA[key][1]
-        name = f"{prefix}{key}_{units}"
+        column = psd.get(psd_csv_column(key, units, measured=measured))
         f_hz = peaks_hz[key]
         value = None
-        if f_hz is not None and name in header:
-            value = float(data[int(np.argmin(np.abs(data[:, 0] - float(f_hz)))), header.index(name)])
+        if f_hz is not None and column is not None:
+            value = float(column[int(np.argmin(np.abs(psd["frequency_hz"] - float(f_hz))))])
         out[f"{prefix}psd_{key}_peak_hz"] = f_hz
         out[f"{prefix}psd_{key}_peak_{unit_name(units)}"] = value
     return out
@@ -239,9 +239,9 @@ def summary_columns(summary: Mapping[str, Any], psd_csv: Path) -> dict[str, Any]
         "patient_lateral_a_w_rms_m_s2": lat.get("a_w_rms_m_s2"),
         "patient_lateral_health_zone": lat.get("health_zone"),
     }
-    cols.update(psd_peaks(psd_csv, summary.get("psd_peak_hz") or {}))
-    measured = summary.get("measured_psd_peak_hz") or {}
-    cols.update(psd_peaks(psd_csv, measured, prefix="measured_"))
+    psd = read_psd_csv(psd_csv)  # once, for the predicted and the measured peaks
+    cols.update(psd_peaks(psd, summary.get("psd_peak_hz") or {}))
+    cols.update(psd_peaks(psd, summary.get("measured_psd_peak_hz") or {}, measured=True))
     cols["warnings"] = "; ".join(one_line(w) for w in summary.get("warnings") or ())
     return cols
 

@@ -525,13 +525,26 @@ def _read_bodies(source: BagSource, *, exclude: str) -> dict[str, ImuBatch]:
     return found
 
 
+def psd_csv_column(key: str, units: str, *, measured: bool = False) -> str:
+    """The psd.csv column of spectrum ``key`` in ``units``, e.g. ``patient_vertical_(m/s^2)^2/Hz``."""
+    return f"{'measured_' if measured else ''}{key}_{units}"
+
+
+def read_psd_csv(path: Path) -> dict[str, np.ndarray]:
+    """psd.csv as its columns (``frequency_hz`` and :func:`psd_csv_column` names) -> values."""
+    with path.open() as fh:
+        header = fh.readline().strip().split(",")
+        data = np.loadtxt(fh, delimiter=",", ndmin=2)
+    return {name: data[:, i] for i, name in enumerate(header)}
+
+
 def _write_psd_csv(path: Path, spectra: dict[str, Spectrum], measured: dict[str, Spectrum]) -> None:
     first = next(iter(spectra.values()))
     columns = {"frequency_hz": first.freq_hz}
     for k, s in spectra.items():
-        columns[f"{k}_{s.units}"] = s.psd
+        columns[psd_csv_column(k, s.units)] = s.psd
     for k, s in measured.items():
-        columns[f"measured_{k}_{s.units}"] = s.psd
+        columns[psd_csv_column(k, s.units, measured=True)] = s.psd
     header = ",".join(columns)
     np.savetxt(path, np.column_stack(list(columns.values())), delimiter=",", header=header, comments="", fmt="%.8g")
 

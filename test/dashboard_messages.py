@@ -5,8 +5,11 @@ A module of its own (as ``ros_harness.py``), so that no test file imports anothe
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -28,6 +31,26 @@ def require_chromium() -> None:
         if os.environ.get("NPTS_ROLL_SKIP_BROWSER") == "1":
             pytest.skip("NPTS_ROLL_SKIP_BROWSER=1 and no /usr/bin/chromium")
         pytest.fail("no /usr/bin/chromium: `apt-get install chromium` (CI does), or NPTS_ROLL_SKIP_BROWSER=1")
+
+
+@contextlib.contextmanager
+def chromium_page(problems: list[str], *, console_errors: bool = False) -> Iterator[Any]:
+    """A page of headless Chromium (1280 x 1000) whose page errors, and with ``console_errors``
+    its console errors, are appended to ``problems``; the browser is closed on the way out."""
+    require_chromium()
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 1000})
+            page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
+            if console_errors:
+                page.on("console", lambda msg: problems.append(f"console {msg.type}: {msg.text}")
+                        if msg.type == "error" else None)
+            yield page
+        finally:
+            browser.close()
 
 T0_NS = 1_700_000_000_000_000_000  # a multiple of 20 ms: the envelope's blocks start with it
 #: diagnostics values of a node running at 500 Hz and keeping up.

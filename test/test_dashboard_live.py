@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from dashboard_messages import CHROMIUM, CHROMIUM_ARGS, require_chromium
+from dashboard_messages import chromium_page
 from ros_harness import REPO, Harness, NodeProcess, node_command
 
 from npts_roll.io import topics
@@ -78,44 +78,33 @@ def live() -> Iterator[Live]:
 
 
 def test_the_page_draws_the_live_node(live: Live, tmp_path: Path) -> None:
-    require_chromium()
-    from playwright.sync_api import sync_playwright
-
     problems: list[str] = []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 1000})
-            page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
-            page.on("console", lambda msg: problems.append(f"console {msg.type}: {msg.text}")
-                    if msg.type == "error" else None)
-            page.goto(f"http://127.0.0.1:{live.port}/", timeout=60_000)
-            # Data in both charts (points drawn, after decimation), metrics and a status, 15 s of strip.
-            page.wait_for_function(
-                """() => { const d = window.__dashboard;
-                           return d && d.stripSpan_s >= 15 && d.points.strip > 400 && d.points.psd > 100
-                             && d.metrics && d.metrics.vertical
-                             && d.metrics.vertical.a_w_rms_m_s2 > 0 && d.status && d.status.level !== null
-                             && d.status.alerts.length > 0; }""",
-                timeout=120_000, polling=500)
-            time.sleep(2.0)  # a few more redraws, then look
-            state: dict[str, Any] = page.evaluate("() => JSON.parse(JSON.stringify(window.__dashboard))")
-            text = {sel: page.inner_text(sel) for sel in ("#m-a_w", "#m-vdv", "#m-mtvv", "#m-crest", "#m-running_rms",
-                                                          "#s-input", "#level", "#m-zone", "#banner", "#psd-peaks")}
-            units = page.eval_on_selector_all(".tile .unit", "els => els.map(e => e.textContent)")
-            comfort_on = page.eval_on_selector_all("#comfort-scale li.on", "els => els.map(e => e.textContent)")
-            canvases = page.eval_on_selector_all("#strip canvas, #psd canvas", "els => els.length")
-            shot = tmp_path / "dashboard.png"
-            page.screenshot(path=str(shot), full_page=True)
-            # A tablet upright: one column, charts resized, nothing wider than the screen.
-            page.set_viewport_size({"width": 820, "height": 1180})
-            time.sleep(1.0)
-            overflow = page.evaluate("() => document.documentElement.scrollWidth - window.innerWidth")
-            chart_width = page.evaluate("() => document.querySelector('#psd canvas').getBoundingClientRect().width")
-            tablet = tmp_path / "dashboard_tablet.png"
-            page.screenshot(path=str(tablet), full_page=True)
-        finally:
-            browser.close()
+    with chromium_page(problems, console_errors=True) as page:
+        page.goto(f"http://127.0.0.1:{live.port}/", timeout=60_000)
+        # Data in both charts (points drawn, after decimation), metrics and a status, 15 s of strip.
+        page.wait_for_function(
+            """() => { const d = window.__dashboard;
+                       return d && d.stripSpan_s >= 15 && d.points.strip > 400 && d.points.psd > 100
+                         && d.metrics && d.metrics.vertical
+                         && d.metrics.vertical.a_w_rms_m_s2 > 0 && d.status && d.status.level !== null
+                         && d.status.alerts.length > 0; }""",
+            timeout=120_000, polling=500)
+        time.sleep(2.0)  # a few more redraws, then look
+        state: dict[str, Any] = page.evaluate("() => JSON.parse(JSON.stringify(window.__dashboard))")
+        text = {sel: page.inner_text(sel) for sel in ("#m-a_w", "#m-vdv", "#m-mtvv", "#m-crest", "#m-running_rms",
+                                                      "#s-input", "#level", "#m-zone", "#banner", "#psd-peaks")}
+        units = page.eval_on_selector_all(".tile .unit", "els => els.map(e => e.textContent)")
+        comfort_on = page.eval_on_selector_all("#comfort-scale li.on", "els => els.map(e => e.textContent)")
+        canvases = page.eval_on_selector_all("#strip canvas, #psd canvas", "els => els.length")
+        shot = tmp_path / "dashboard.png"
+        page.screenshot(path=str(shot), full_page=True)
+        # A tablet upright: one column, charts resized, nothing wider than the screen.
+        page.set_viewport_size({"width": 820, "height": 1180})
+        time.sleep(1.0)
+        overflow = page.evaluate("() => document.documentElement.scrollWidth - window.innerWidth")
+        chart_width = page.evaluate("() => document.querySelector('#psd canvas').getBoundingClientRect().width")
+        tablet = tmp_path / "dashboard_tablet.png"
+        page.screenshot(path=str(tablet), full_page=True)
     out = REPO / "out" / "dashboard_screenshot.png"
     out.parent.mkdir(exist_ok=True)
     shutil.copyfile(shot, out)

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from dashboard_messages import CHROMIUM, CHROMIUM_ARGS, RUNNING, T0_NS, diagnostics, joint_state, require_chromium
+from dashboard_messages import RUNNING, T0_NS, chromium_page, diagnostics, joint_state
 
 from npts_roll.dashboard.server import Dashboard
 from npts_roll.dashboard.views import Thresholds
@@ -169,53 +169,44 @@ def _until(page: Any, condition: str, timeout_s: float) -> dict[str, Any]:
 
 def test_the_page_says_not_live_when_the_imu_stops_or_the_link_goes_silent(
         served: tuple[Dashboard, Feeder, Relay], tmp_path: Path) -> None:
-    require_chromium()
-    from playwright.sync_api import sync_playwright
-
     d, feeder, relay = served
     problems: list[str] = []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 1000})
-            page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
-            page.goto(f"http://127.0.0.1:{d.port}/", timeout=60_000)
-            live = _until(page, "d.live === true && d.metrics && d.metrics.vertical.a_w_rms_m_s2 > 0", 60)
-            assert live["stale"] is False and live["staleShown"] is False and live["level"] == "OK"
-            assert live["alertShown"] and "above the alert threshold 0.35 m/s^2" in live["alertText"]
-            assert float(live["a_w"]) == A_W_M_S2
+    with chromium_page(problems) as page:
+        page.goto(f"http://127.0.0.1:{d.port}/", timeout=60_000)
+        live = _until(page, "d.live === true && d.metrics && d.metrics.vertical.a_w_rms_m_s2 > 0", 60)
+        assert live["stale"] is False and live["staleShown"] is False and live["level"] == "OK"
+        assert live["alertShown"] and "above the alert threshold 0.35 m/s^2" in live["alertText"]
+        assert float(live["a_w"]) == A_W_M_S2
 
-            # The IMU stops; the node still reports and republishes its metrics.
-            feeder.samples.clear()
-            t0 = time.monotonic()
-            no_input = _until(page, "d.live === false", 30)
-            seen_s = {"IMU stopped": time.monotonic() - t0}
-            assert no_input["stale"] and no_input["staleShown"]
-            assert "NOT LIVE: no samples answered" in no_input["staleText"]
-            assert no_input["linkDown"] is False and no_input["level"] == "WARN"  # the node's level is current
-            assert "not live" in no_input["alertText"]  # the alert stays, marked as an old value
-            page.screenshot(path=str(tmp_path / "no_input.png"), full_page=True)
-            feeder.samples.set()
-            assert _until(page, "d.live === true", 30)["stale"] is False
+        # The IMU stops; the node still reports and republishes its metrics.
+        feeder.samples.clear()
+        t0 = time.monotonic()
+        no_input = _until(page, "d.live === false", 30)
+        seen_s = {"IMU stopped": time.monotonic() - t0}
+        assert no_input["stale"] and no_input["staleShown"]
+        assert "NOT LIVE: no samples answered" in no_input["staleText"]
+        assert no_input["linkDown"] is False and no_input["level"] == "WARN"  # the node's level is current
+        assert "not live" in no_input["alertText"]  # the alert stays, marked as an old value
+        page.screenshot(path=str(tmp_path / "no_input.png"), full_page=True)
+        feeder.samples.set()
+        assert _until(page, "d.live === true", 30)["stale"] is False
 
-            # The link goes silent: no close, no error, just nothing. The page must say so and,
-            # when the link comes back, reconnect on its own.
-            relay.silent.set()
-            t0 = time.monotonic()
-            silent = _until(page, "d.live === false", 30)
-            seen_s["link silent"] = time.monotonic() - t0
-            assert silent["stale"] and silent["staleShown"]
-            assert "dashboard" in silent["notLive"], silent["notLive"]  # the link, not the node
-            assert "last known, not live" in silent["alertText"]
-            assert silent["linkDown"] is True  # the level shown is an old one, and marked so
-            silent = _until(page, "d.reconnects >= 1", 30)
-            page.screenshot(path=str(tmp_path / "link_silent.png"), full_page=True)
-            relay.silent.clear()
-            back = _until(page, "d.live === true && d.connected", 60)
-            advertised = page.evaluate("() => window.__dashboard.advertised")
-            assert len(advertised) == len(set(advertised)) == len(d.raw_topics()) + 7  # not once per connection
-            assert back["stale"] is False and back["staleShown"] is False and float(back["a_w"]) == A_W_M_S2
-        finally:
-            browser.close()
+        # The link goes silent: no close, no error, just nothing. The page must say so and,
+        # when the link comes back, reconnect on its own.
+        relay.silent.set()
+        t0 = time.monotonic()
+        silent = _until(page, "d.live === false", 30)
+        seen_s["link silent"] = time.monotonic() - t0
+        assert silent["stale"] and silent["staleShown"]
+        assert "dashboard" in silent["notLive"], silent["notLive"]  # the link, not the node
+        assert "last known, not live" in silent["alertText"]
+        assert silent["linkDown"] is True  # the level shown is an old one, and marked so
+        silent = _until(page, "d.reconnects >= 1", 30)
+        page.screenshot(path=str(tmp_path / "link_silent.png"), full_page=True)
+        relay.silent.clear()
+        back = _until(page, "d.live === true && d.connected", 60)
+        advertised = page.evaluate("() => window.__dashboard.advertised")
+        assert len(advertised) == len(set(advertised)) == len(d.raw_topics()) + 7  # not once per connection
+        assert back["stale"] is False and back["staleShown"] is False and float(back["a_w"]) == A_W_M_S2
     print(f"\nscreenshots in {tmp_path}; shown as not live after " + ", ".join(f"{k}: {v:.1f} s" for k, v in seen_s.items()))
     assert problems == [], problems

@@ -90,9 +90,15 @@ def test_the_page_draws_the_live_node(live: Live, tmp_path: Path) -> None:
                          && d.status.alerts.length > 0; }""",
             timeout=120_000, polling=500)
         time.sleep(2.0)  # a few more redraws, then look
-        state: dict[str, Any] = page.evaluate("() => JSON.parse(JSON.stringify(window.__dashboard))")
-        text = {sel: page.inner_text(sel) for sel in ("#m-a_w", "#m-vdv", "#m-mtvv", "#m-crest", "#m-running_rms",
-                                                      "#s-input", "#level", "#m-zone", "#banner", "#psd-peaks")}
+        # The page's state and its text in one evaluate (the page's JS cannot run in between): read
+        # apart, a metrics message arriving between the two made them disagree.
+        seen: dict[str, Any] = page.evaluate(
+            """(sels) => ({state: JSON.parse(JSON.stringify(window.__dashboard)),
+                           text: Object.fromEntries(sels.map(s => [s, document.querySelector(s).innerText]))})""",
+            ["#m-a_w", "#m-vdv", "#m-mtvv", "#m-crest", "#m-running_rms", "#s-input", "#level", "#m-zone", "#banner",
+             "#psd-peaks"])
+        state: dict[str, Any] = seen["state"]
+        text: dict[str, str] = seen["text"]
         units = page.eval_on_selector_all(".tile .unit", "els => els.map(e => e.textContent)")
         comfort_on = page.eval_on_selector_all("#comfort-scale li.on", "els => els.map(e => e.textContent)")
         canvases = page.eval_on_selector_all("#strip canvas, #psd canvas", "els => els.length")

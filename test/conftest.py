@@ -29,7 +29,7 @@ SLOW_MODULES = frozenset({
     "test_caveats", "test_makebag_chunked", "test_estimator", "test_estimation_offline", "test_journal",
     "test_cli_startup", "test_dashboard_tls", "test_diagnostics", "test_namespace", "test_dashboard_web",
     "test_dashboard_stale", "test_dashboard_link", "test_replay", "test_csv", "test_gravity", "test_fit",
-    "test_makebag_yaw",
+    "test_makebag_yaw", "test_trip_end",
 })
 
 

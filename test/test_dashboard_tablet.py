@@ -166,7 +166,10 @@ def test_the_page_on_an_upright_tablet_says_one_level_one_unit_style_the_trip_an
                                                "· 2 sessions of the node")
             assert "95" in page.evaluate("() => document.getElementById('t-above').textContent")
             assert seen["tripBanner"] == "Trip not recorded: database or disk is full"
+            # Started without --allow-trip-end: no button, the commands that end it on the vehicle.
+            assert "npts-roll end-trip --namespace /ambulance_3" in seen["reset"]
             assert "ros2 service call /ambulance_3/trip/end std_srvs/srv/Trigger" in seen["reset"]
+            assert page.evaluate("() => document.getElementById('t-end').hidden")
 
             # The node's caveats, in words, not only its WARN.
             caveats = seen["caveats"]

@@ -29,7 +29,7 @@ from typing import Any
 from ..core.errors import NptsRollError, ParameterError
 from ..dashboard.access import url_host
 from ..dashboard.foxglove_server import CLIENT_TIMEOUT_S, MAX_CLIENTS
-from ..dashboard.server import Dashboard, Link, is_loopback
+from ..dashboard.server import Dashboard, EndTrip, Link, is_loopback
 from ..dashboard.views import Thresholds
 
 
@@ -103,6 +103,9 @@ def add_dashboard_arguments(parser: argparse.ArgumentParser) -> None:
                         help="alert when the patient's frequency-weighted r.m.s. a_w (either axis) exceeds M_S2 [m/s^2]")
     parser.add_argument("--alert-vdv", type=float, default=None, metavar="M_S175",
                         help="alert when the patient's vibration dose value (either axis) exceeds M_S175 [m/s^1.75]")
+    parser.add_argument("--allow-trip-end", action="store_true",
+                        help="the page gets an 'End this trip' button (the node's trip/end service); on loopback, "
+                        "or paired over TLS, never with --insecure; each use is logged with who asked")
     parser.add_argument("--nice", type=int, default=10, metavar="N",
                         help="lower this process's scheduling priority by N (default 10; 0 keeps it), so that on "
                         "the node's machine the node gets the CPU first")
@@ -168,15 +171,35 @@ def run_dashboard(args: argparse.Namespace) -> int:
         link, token, hosts = build_link(args)
     except ValueError as exc:  # an --allow-origin that is not an origin
         raise ParameterError(str(exc)) from None
+    if args.allow_trip_end and link.insecure:
+        raise ParameterError("--allow-trip-end with --insecure would let anyone on the network end the patient's "
+                             "trip: serve with TLS and pairing to allow it")
     if link.insecure:
         _say(f"WARNING: --insecure: serving on {args.host} without TLS and without pairing: anyone who can reach it "
              "reads the patient's data")
     if args.nice:
         _lower_priority(args.nice)
+    with contextlib.ExitStack() as stack:
+        end_trip: EndTrip | None = None
+        if args.allow_trip_end:
+            from ..ros.trip_client import TripEnder
+
+            ender = stack.enter_context(TripEnder(args.namespace, ros_args=args.ros_args))
+
+            def ask_node() -> tuple[bool, str]:
+                answer = ender.end()
+                return answer.success, answer.message
+
+            end_trip = ask_node
+
+        dashboard = Dashboard(namespace=args.namespace, host=args.host, port=args.port,
+                              foxglove_port=args.foxglove_port, thresholds=thresholds, link=link, end_trip=end_trip)
+        return _serve(args, dashboard, link, token, hosts)
+
+
+def _serve(args: argparse.Namespace, dashboard: Dashboard, link: Link, token: Any, hosts: list[str]) -> int:
     from ..ros.topic_tap import spin_tap, tapped_topics  # rclpy only when it runs
 
-    dashboard = Dashboard(namespace=args.namespace, host=args.host, port=args.port, foxglove_port=args.foxglove_port,
-                          thresholds=thresholds, link=link)
     with dashboard:
         scheme = "https" if dashboard.tls else "http"
         # The address bound, or for every interface (0.0.0.0, ::) this machine's name.

@@ -95,6 +95,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "batch": ("npts_roll.cli.batch", "run a campaign of recordings on Dask: one table, one report"),
     "dashboard": ("npts_roll.cli.dashboard", "serve the node's topics to Foxglove and a live web page"),
     "trips": ("npts_roll.cli.trips", "list the trips in a node's journal, or write one trip's report"),
+    "end-trip": ("npts_roll.cli.end_trip", "end the running node's trip (its trip/end service)"),
 }
 
 

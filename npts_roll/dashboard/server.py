@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import ipaddress
 import json
+import math
 import socket
 import ssl
 import sys
@@ -40,10 +41,20 @@ from .access import Admitted, Gate
 from .foxglove_server import CLIENT_TIMEOUT_S, MAX_CLIENTS, SUBPROTOCOLS, Channel, FoxgloveServer
 from .pairing import Pairing
 from .views import JSON_CHANNELS, DashboardState, Published, Thresholds, ros2msg_schema, schema_of
-from .web import StaticServer
+from .web import ACTION_HEADER, StaticServer
 
 #: Names a loopback dashboard answers to besides its own address.
 LOOPBACK_NAMES: Final = ("localhost", "127.0.0.1", "::1")
+#: The page's "End this trip" button: its path and the action name its request carries.
+TRIP_END_PATH: Final = "/trip/end"
+TRIP_END_ACTION: Final = "end-trip"
+#: At most one trip end per this many seconds, whoever asks [s]: a double tap, a page reloaded
+#: with a resubmit, or a client in a loop ends one trip, not the next patient's too.
+TRIP_END_MIN_INTERVAL_S: Final = 5.0
+
+#: Ends the node's trip: () -> (whether a trip was ended, the node's answer); raises
+#: NptsRollError when no node answers.
+EndTrip = Callable[[], tuple[bool, str]]
 
 
 def is_loopback(host: str) -> bool:
@@ -110,6 +121,7 @@ class Dashboard:
         contract: Mapping[str, str] | None = None,
         link: Link | None = None,
         log: Callable[[str], None] = _stderr,
+        end_trip: EndTrip | None = None,
     ) -> None:
         self.namespace = namespace
         self.host = host
@@ -118,6 +130,12 @@ class Dashboard:
                                                                   or self.link.ssl_context is None):
             raise ParameterError(f"serving on {host}, off loopback, needs TLS and pairing (a Link with ssl_context "
                                  "and pairing), or insecure=True")
+        if end_trip is not None and self.link.insecure:
+            raise ParameterError("--allow-trip-end with --insecure would let anyone on the network end the patient's "
+                                 "trip: serve with TLS and pairing to allow it")
+        self._end_trip = end_trip
+        self._end_lock = threading.Lock()
+        self._last_end_mono = -math.inf
         self.state = DashboardState(namespace, thresholds)
         self._lock = threading.Lock()  # on_message and on_tick may come from different threads
         self._log = log
@@ -148,7 +166,9 @@ class Dashboard:
         self._static = StaticServer(host, port, self._config, gate=self.gate, ssl_context=self.link.ssl_context,
                                     diagnostics=self.diagnostics, ca_pem=self.link.ca_pem,
                                     ca_fingerprint=self.link.ca_fingerprint_sha256,
-                                    session_ttl_s=self.link.session_ttl_s)
+                                    session_ttl_s=self.link.session_ttl_s,
+                                    actions={TRIP_END_PATH: (TRIP_END_ACTION, self._end_trip_action)}
+                                    if end_trip is not None else None)
         self._started_s = time.time()
         self._running = False
 
@@ -212,11 +232,36 @@ class Dashboard:
             "thresholds": {"a_w_m_s2": self.state.thresholds.a_w_m_s2,
                            "vdv_m_s175": self.state.thresholds.vdv_m_s175},
             "psd_keys": list(topics.PSD_TOPICS),
-            # How the operator ends the trip: the node's service, called on the vehicle's computer
-            # (the dashboard only reads; see the README, "Ending a trip").
+            # How the operator ends the trip: the page's button when the dashboard was started with
+            # --allow-trip-end, else the command on the vehicle's computer (README, "Ending a trip").
             "trip_end": {"service": topics.join_namespace(self.namespace, topics.TRIP_END),
-                         "type": topics.TRIP_END_TYPE},
+                         "type": topics.TRIP_END_TYPE, "button": self._end_trip is not None,
+                         "path": TRIP_END_PATH, "header": {ACTION_HEADER: TRIP_END_ACTION},
+                         "command": "npts-roll end-trip" + (f" --namespace {self.namespace}" if self.namespace else "")},
         }
+
+    def _end_trip_action(self, peer: str, credential: str) -> tuple[HTTPStatus, dict[str, Any]]:
+        """``POST /trip/end`` from the page: one at a time, at most one per
+        :data:`TRIP_END_MIN_INTERVAL_S`, each logged with who asked and what the node answered."""
+        assert self._end_trip is not None
+        if not self._end_lock.acquire(blocking=False):
+            return HTTPStatus.CONFLICT, {"success": False, "message": "a trip end is already being asked for"}
+        try:
+            wait_s = self._last_end_mono + TRIP_END_MIN_INTERVAL_S - time.monotonic()
+            if wait_s > 0:
+                return HTTPStatus.TOO_MANY_REQUESTS, {
+                    "success": False, "message": f"a trip was ended less than {TRIP_END_MIN_INTERVAL_S:g} s ago: "
+                                                 f"wait {math.ceil(wait_s):.0f} s"}
+            self._last_end_mono = time.monotonic()
+            try:
+                ended, message = self._end_trip()
+            except NptsRollError as exc:
+                self._log(f"trip end asked by {peer} ({credential}): not done: {exc}")
+                return HTTPStatus.SERVICE_UNAVAILABLE, {"success": False, "message": str(exc)}
+            self._log(f"trip end asked by {peer} ({credential}): {message}")
+            return HTTPStatus.OK, {"success": ended, "message": message}
+        finally:
+            self._end_lock.release()
 
     def diagnostics(self) -> dict[str, Any]:
         """The link as a user checks it: encrypted, paired, who is connected, what they lost."""

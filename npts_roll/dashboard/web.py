@@ -12,6 +12,11 @@ page, with the token of its pairing URL's fragment) trades the token for a sessi
 (``HttpOnly; Secure; SameSite=Strict``); ``/ca.pem`` and ``/ca.html`` hand out the local CA that a
 tablet installs once. Over TLS when the dashboard has a certificate (the handshake is made in the
 request's own thread, under its timeout, so a client that never completes it holds nothing else).
+
+Actions (``POST`` to a path of ``actions``, today only ``/trip/end`` when the dashboard was started
+with ``--allow-trip-end``) pass the same two checks and, besides, must carry the header
+``X-Npts-Roll-Action`` naming the action: a page of another site cannot send that header without
+a CORS preflight, which this server never grants, and an HTML form cannot send it at all.
 """
 
 from __future__ import annotations
@@ -30,12 +35,17 @@ from typing import Any, Final
 from urllib.parse import urlsplit
 
 from ..core.errors import OutputError
-from .access import Gate, Refusal
+from .access import Admitted, Gate, Refusal
 
 #: A connection silent this long is closed [s].
 IDLE_TIMEOUT_S: Final = 10.0
 #: Largest body of ``POST /pair`` [bytes] (a token is 43 characters).
 MAX_PAIR_BODY: Final = 1024
+#: The header an action's request must carry, with the action's name as its value.
+ACTION_HEADER: Final = "X-Npts-Roll-Action"
+
+#: An action: (peer, credential) -> (HTTP status, JSON answer). It logs what it did itself.
+Action = Callable[[str, str], tuple[HTTPStatus, Mapping[str, Any]]]
 
 CONTENT_TYPES: Final[Mapping[str, str]] = {
     ".html": "text/html; charset=utf-8",
@@ -97,7 +107,8 @@ class StaticServer:
     def __init__(self, host: str, port: int, config: Callable[[], Mapping[str, Any]], *, gate: Gate | None = None,
                  ssl_context: ssl.SSLContext | None = None,
                  diagnostics: Callable[[], Mapping[str, Any]] | None = None, ca_pem: bytes | None = None,
-                 ca_fingerprint: str | None = None, session_ttl_s: float = 12 * 3600.0) -> None:
+                 ca_fingerprint: str | None = None, session_ttl_s: float = 12 * 3600.0,
+                 actions: Mapping[str, tuple[str, Action]] | None = None) -> None:
         self.host = host
         self._port = port
         self._config = config
@@ -109,6 +120,8 @@ class StaticServer:
         self._ca_pem = ca_pem
         self._ca_fingerprint = ca_fingerprint
         self._session_ttl_s = session_ttl_s
+        #: URL path -> (action name, action).
+        self._actions = dict(actions or {})
         self._httpd: ThreadingHTTPServer | None = None
         self._thread: threading.Thread | None = None
 
@@ -119,6 +132,7 @@ class StaticServer:
     def start(self) -> None:
         files, config, gate, diagnostics = self.files, self._config, self.gate, self._diagnostics
         ca_pem, fingerprint, tls = self._ca_pem, self._ca_fingerprint, self._ssl is not None
+        actions = self._actions
 
         class Handler(BaseHTTPRequestHandler):
             server_version = "npts-roll-dashboard"
@@ -151,7 +165,11 @@ class StaticServer:
 
             def do_POST(self) -> None:
                 """``POST /pair`` with the token as its body: a session cookie for it (the page takes
-                the token from its URL's fragment, which no request carries)."""
+                the token from its URL's fragment, which no request carries); or an action."""
+                path = urlsplit(self.path).path
+                if path in actions:
+                    self._act(path, *actions[path])
+                    return
                 refusal = gate.check_site(self.headers, self._peer(), "POST /pair")
                 if refusal is None and (urlsplit(self.path).path != "/pair" or not gate.paired):
                     self.send_error(HTTPStatus.NOT_FOUND, "not part of the dashboard")
@@ -176,6 +194,39 @@ class StaticServer:
                 self.send_header("Set-Cookie", pairing.cookie_header(pairing.open_session(), secure=tls))
                 self.send_header("Cache-Control", "no-store")
                 self.end_headers()
+
+            def _act(self, path: str, name: str, action: Action) -> None:
+                what = f"POST {path}"
+                refusal = gate.check_site(self.headers, self._peer(), what)
+                verdict: Admitted | Refusal | None = None
+                if refusal is None:
+                    verdict = gate.check_credential(self.headers, self.path, self._peer(), what)
+                    if isinstance(verdict, Refusal):
+                        refusal = verdict
+                try:
+                    length = int(self.headers.get("Content-Length") or "0")
+                except ValueError:
+                    length = -1
+                if refusal is None and (self.headers.get(ACTION_HEADER) or "").strip().lower() != name:
+                    refusal = gate.refuse(self._peer(), what, Refusal(
+                        HTTPStatus.FORBIDDEN, f"{what} must carry the header {ACTION_HEADER}: {name}"))
+                if refusal is None and not 0 <= length <= MAX_PAIR_BODY:
+                    refusal = Refusal(HTTPStatus.BAD_REQUEST, f"{what} takes no body")
+                if refusal is not None:
+                    self._refuse(refusal)
+                    return
+                if length:
+                    self.rfile.read(length)
+                assert isinstance(verdict, Admitted)
+                status, answer = action(self._peer(), verdict.credential)
+                content = json.dumps(answer).encode()
+                self.send_response(status)
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(content)))
+                self.send_header("Cache-Control", "no-store")
+                self.send_header("X-Content-Type-Options", "nosniff")
+                self.end_headers()
+                self.wfile.write(content)
 
             def _peer(self) -> str:
                 host, port = self.client_address[0], self.client_address[1]

@@ -236,13 +236,42 @@ function onTrip(t) {
     (t.gap_s ? ` (gaps ${duration(t.gap_s)}, not counted)` : "") +
     ` · ${t.sessions ?? "–"} session${t.sessions === 1 ? "" : "s"} of the node` +
     (t.start_utc ? ` · started ${t.start_utc}` : "");
-  const end = (config && config.trip_end) || { service: "trip/end", type: "std_srvs/srv/Trigger" };
-  $("t-reset").textContent = `To end this trip and start the next, on the vehicle's computer: ros2 service call ` +
-    `${end.service} ${end.type} (the dashboard only reads: nothing on the network can end a trip).`;
+  showTripEnd(t);
   const banner = $("trip-banner");
   banner.hidden = !t.not_recorded;
   banner.className = "banner" + (t.journal === "failing" ? " alert" : "");
   $("trip-banner-title").textContent = t.not_recorded ? `Trip not recorded: ${t.not_recorded}` : "";
+}
+
+// Ending the trip: the button when the dashboard allows it (--allow-trip-end), else the command.
+let tripEndAnswer = "";
+function showTripEnd(t) {
+  const end = (config && config.trip_end) || { service: "trip/end", type: "std_srvs/srv/Trigger", button: false };
+  const button = $("t-end");
+  button.hidden = !end.button;
+  button.disabled = !end.button || t.state !== "open";
+  const how = end.button ? "The button ends it: the next sample starts a new trip; nothing recorded is deleted."
+    : `To end this trip and start the next, on the vehicle's computer: ${end.command || "npts-roll end-trip"} ` +
+      `(or ros2 service call ${end.service} ${end.type}); the dashboard was started without --allow-trip-end.`;
+  $("t-reset").textContent = tripEndAnswer ? `${tripEndAnswer} · ${how}` : how;
+}
+
+async function endTrip() {
+  const end = config && config.trip_end;
+  if (!end || !end.button) return;
+  if (!window.confirm("End this trip? Its totals are kept in the record; the next sample starts a new trip.")) return;
+  const button = $("t-end");
+  button.disabled = true;
+  try {
+    const response = await fetch(end.path, { method: "POST", headers: end.header, cache: "no-store" });
+    const text = await response.text();
+    let answer;
+    try { answer = JSON.parse(text); } catch (e) { answer = { message: text.trim() }; }
+    tripEndAnswer = (response.ok && answer.success ? "Ended: " : "Not ended: ") + (answer.message || response.status);
+  } catch (e) {
+    tripEndAnswer = `Not ended: ${e}`;
+  }
+  $("t-reset").textContent = tripEndAnswer;
 }
 
 // The vehicle is the namespace's last name (/fleet/ambulance_1 -> ambulance_1); the root says so.
@@ -547,6 +576,7 @@ function setPill(text, cls) {
 
 async function start() {
   $("pair-form").addEventListener("submit", pairWithToken);
+  $("t-end").addEventListener("click", endTrip);
   makeCharts();
   onMetrics({ vertical: {}, lateral: {} });
   checkLive();

@@ -119,6 +119,25 @@ def test_trip_sine_of_known_amplitude() -> None:
     assert s["patient"]["eu_zone"] == "below_action"  # A(8) of one minute is small
 
 
+@pytest.mark.parametrize(("duration_s", "zone", "provisional", "said"), [
+    (1.8, "too_short", True, "only 1.8 s measured: under the 227 s ISO 2631-1 (clause 5.5) asks for"),
+    (300.0, "above", False, "5.0 min measured: ISO 2631-1 Fig. B.1 starts at 10 min"),
+    (900.0, "above", False, None),
+])
+def test_a_short_trip_has_no_health_verdict_and_a_clamped_zone_is_said(duration_s: float, zone: str,
+                                                                       provisional: bool, said: str | None) -> None:
+    # 8 Hz at 10 m/s^2: a_w about 7.4 m/s^2, above the caution zone's 6 m/s^2 upper bound at 10 min
+    # (ISO 2631-1 Eq. B.1) and so above it at any longer duration.
+    trip, _ = _sine_trip(10.0, 8.0, duration_s)
+    s = trip.summary()
+    assert (s["patient"]["health_zone"], s["provisional"]) == (zone, provisional)
+    clamp_or_short = [c for c in s["caveats"] if "Fig. B.1" in c or "clause 5.5" in c]
+    if said is None:
+        assert clamp_or_short == []
+    else:
+        assert len(clamp_or_short) == 1 and clamp_or_short[0].startswith(said)
+
+
 def test_trip_state_round_trip_and_gap_restart_equal_uninterrupted() -> None:
     # A record with a gap, fed to one trip, equals two trips (the second resumed from the first's
     # JSON state) fed the two halves: sums add, the weighting restarts at the gap in both.

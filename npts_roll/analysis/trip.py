@@ -45,8 +45,11 @@ from .exposure_limits import (
 )
 from .iso2631 import (
     CREST_FACTOR_LIMIT,
+    HGCZ_MAX_DURATION_S,
+    HGCZ_MIN_DURATION_S,
     HGCZ_VDV_LOWER_M_S175,
     HGCZ_VDV_UPPER_M_S175,
+    MIN_DURATION_S,
     WeightingFilter,
     hgcz_bounds_m_s2,
 )
@@ -267,12 +270,23 @@ class TripExposure:
             caveats.append(f"{self.restarts} model restart(s): the weighting restarted at rest after each gap")
         if measured > 0 and gap_s > 0.01 * measured + 1.0:
             caveats.append(f"{gap_s:.1f} s of the trip's span is not measured (gaps are not zeros)")
+        if 0 < measured < MIN_DURATION_S:
+            caveats.append(f"only {measured:.1f} s measured: under the {MIN_DURATION_S:g} s ISO 2631-1 (clause 5.5) "
+                           "asks for, the values are provisional and there is no health verdict (too short)")
+        elif measured > 0 and measured < HGCZ_MIN_DURATION_S:
+            caveats.append(f"{measured / 60:.1f} min measured: ISO 2631-1 Fig. B.1 starts at 10 min, so the caution "
+                           "zone's bounds are those of 10 min")
+        elif measured > HGCZ_MAX_DURATION_S:
+            caveats.append(f"{measured / 3600:.1f} h measured: ISO 2631-1 Fig. B.1 ends at 24 h, so the caution "
+                           "zone's bounds are those of 24 h")
         if len(self.rates_hz) > 1:
             caveats.append(f"sample rate changed during the trip: {', '.join(f'{r:.4g}' for r in self.rates_hz)} Hz")
         if self.rates_hz and min(self.rates_hz) < 200.0 * (1 - 1e-3):
             caveats.append(f"below 200 Hz the weighting covers 0.5-{0.4 * min(self.rates_hz):.3g} Hz, not 0.5-80 Hz")
         return {
             "measured_s": measured,
+            # Under ISO 2631-1's least duration the figures are running ones, not a trip's verdict.
+            "provisional": 0 < measured < MIN_DURATION_S,
             "span_s": self.span_s,
             "gap_s": gap_s,
             "restarts": self.restarts,
@@ -304,7 +318,10 @@ class TripExposure:
 
 
 def _health_zone(dose: AxisDose) -> str:
-    """ISO 2631-1 Annex B zone of one axis over its measured time (as ExposureMeter's ``health_zone``)."""
+    """ISO 2631-1 Annex B zone of one axis over its measured time (as ExposureMeter's ``health_zone``):
+    ``"too_short"`` under :data:`MIN_DURATION_S`, where the standard gives no verdict yet."""
+    if dose.measured_s < MIN_DURATION_S:
+        return "too_short"
     lower, upper = hgcz_bounds_m_s2(dose.measured_s)
     if dose.crest_factor <= CREST_FACTOR_LIMIT:
         value, lo, hi = dose.a_w_m_s2, lower, upper
@@ -313,8 +330,8 @@ def _health_zone(dose: AxisDose) -> str:
     return "below" if value < lo else "caution" if value <= hi else "above"
 
 
-#: Health zone codes as the trip/current topic publishes them (index).
-HEALTH_ZONES: Final = ("none", "below", "caution", "above")
+#: Health zone codes as the trip/current topic publishes them (index; new codes go at the end).
+HEALTH_ZONES: Final = ("none", "below", "caution", "above", "too_short")
 EU_ZONES: Final = ("below_action", "above_action", "above_limit")
 
 

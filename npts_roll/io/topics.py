@@ -299,7 +299,7 @@ def decode_enum(name: str, value: float) -> str | None:
 TRIP_END: Final = "trip/end"
 TRIP_END_TYPE: Final = "std_srvs/srv/Trigger"
 TRIP_STATES: Final = ("none", "open", "ended")
-TRIP_HEALTH_ZONES: Final = ("none", "below", "caution", "above")
+TRIP_HEALTH_ZONES: Final = ("none", "below", "caution", "above", "too_short")
 TRIP_EU_ZONES: Final = ("below_action", "above_action", "above_limit")
 #: Every name of trip/current, in published order (fixed for the node's lifetime).
 TRIP_NAMES: Final = (

@@ -228,7 +228,8 @@ function onTrip(t) {
   euZone.textContent = t.eu_zone ? EU_ZONE_TEXT[t.eu_zone] || t.eu_zone : "–";
   euZone.className = "zone zone-" + (EU_ZONE_CLASS[t.eu_zone] || "none");
   const health = $("t-health");
-  health.textContent = t.health_zone && t.health_zone !== "none" ? t.health_zone : "–";
+  health.textContent = t.health_zone && t.health_zone !== "none"
+    ? t.health_zone.replace("_", " ") + (t.health_zone === "too_short" ? " (provisional)" : "") : "–";
   health.className = "zone zone-" + (t.health_zone || "none");
   const state = { open: "in progress", ended: "ended", none: "no trip yet" }[t.state] || "–";
   $("t-id").textContent = t.trip_id ? `${t.trip_id} · ${state}` : state;

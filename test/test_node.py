@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import signal
 import struct
 import subprocess
@@ -771,12 +772,29 @@ def _diag_client(harness: Harness, namespace: str) -> tuple[Any, list[Any]]:
 def test_a_sideways_imu_is_a_diagnostics_warning_naming_the_fix(harness: Harness) -> None:
     """Live, through a roll_node process: an IMU on its side (+y reads +g) with the default
     mounting. After the running estimate has a few seconds, /diagnostics is WARN and names the
-    axis and the setting, and the node logs it once."""
+    axis and the node's own parameters that fix it, and the node logs it once; a node restarted
+    with exactly those parameters finds gravity on vehicle up."""
+    status, proc = _sideways_run(harness, "/t_side", [])
+    assert "it looks mounted on its side; restart the node with --ros-args -p conditioning.mount_roll_rad:=" \
+        in status.message  # the exact angles, as the node takes them
+    kv = {k.key: k.value for k in status.values}
+    assert kv["gravity.ok"] == "false" and kv["gravity.sensor_axis"] == "+y"
+    assert float(kv["gravity.angle_from_up_deg"]) > 85.0
+    assert sum("WARN" in line and "gravity is on +y" in line for line in proc.lines) == 1, proc.output
+    advice = re.findall(r"-p (conditioning\.mount_\w+_rad:=[-0-9.]+)", status.message)
+    assert len(advice) == 3, status.message
+    fixed, _ = _sideways_run(harness, "/t_side_fixed", advice)
+    kv = {k.key: k.value for k in fixed.values}
+    assert kv["gravity.ok"] == "true" and float(kv["gravity.angle_from_up_deg"]) < 0.1, fixed.message
+    assert "gravity is on" not in fixed.message
+
+
+def _sideways_run(harness: Harness, ns: str, params: list[str]) -> tuple[Any, NodeProcess]:
+    """A node fed 8 s of an IMU on its side; its first gravity-checked /diagnostics status."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Imu
 
-    ns = "/t_side"
-    proc = NodeProcess(node_command(ns, "imu_qos_reliability:=reliable", "imu_qos_depth:=2000"))
+    proc = NodeProcess(node_command(ns, "imu_qos_reliability:=reliable", "imu_qos_depth:=2000", *params))
     sub, seen = _diag_client(harness, ns)
     pub = harness.node.create_publisher(Imu, f"{ns}/{topics.IMU}", QoSProfile(depth=2000,
                                                                               reliability=ReliabilityPolicy.RELIABLE))
@@ -792,21 +810,18 @@ def test_a_sideways_imu_is_a_diagnostics_warning_naming_the_fix(harness: Harness
             if i % 100 == 99:
                 harness.executor.spin_once(timeout_sec=0.0)
 
-        def warned() -> bool:
-            return any(s.level == b"\x01" and "gravity is on +y of the sensor" in s.message for s in seen)
+        def checked() -> bool:
+            return any("gravity.ok" in {k.key for k in s.values} for s in seen)
 
-        harness.spin_until(warned, 15.0, "the gravity warning in /diagnostics")
-        status = next(s for s in seen if "gravity is on +y" in s.message)
-        assert "it looks mounted on its side; rerun with --mount-rpy-deg " in status.message  # the exact angles
-        kv = {k.key: k.value for k in status.values}
-        assert kv["gravity.ok"] == "false" and kv["gravity.sensor_axis"] == "+y"
-        assert float(kv["gravity.angle_from_up_deg"]) > 85.0
-        proc.wait_for("gravity is on +y of the sensor", 10.0)
+        harness.spin_until(checked, 15.0, "the gravity check in /diagnostics")
+        status = next(s for s in seen if "gravity.ok" in {k.key for k in s.values})
+        if not params:
+            proc.wait_for("gravity is on +y of the sensor", 10.0)
     finally:
         assert proc.stop() == 130, proc.output
         harness.node.destroy_publisher(pub)
         harness.node.destroy_subscription(sub)
-    assert sum("WARN" in line and "gravity is on +y" in line for line in proc.lines) == 1, proc.output
+    return status, proc
 
 
 @pytest.mark.parametrize("reliability", ["best_effort", "reliable"])

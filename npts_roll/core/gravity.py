@@ -339,6 +339,8 @@ class GravityCheck:
     yaw_known: bool = False
     #: The replay options that apply the suggestion (``--mount-rpy-deg R P Y``, degrees), or None.
     advice: str | None = None
+    #: ``message`` as the node words it: the node's parameters instead of the replay's options.
+    node_message: str | None = None
     #: False when the record cannot show gravity's direction (an accelerometer axis not measured):
     #: then ``up_vehicle`` and ``angle_from_up_deg`` are NaN (null in summary.json) and ``ok`` False.
     checked: bool = True
@@ -389,6 +391,13 @@ def advice_flags(suggestion: dict[str, float], cfg: ConditioningConfig) -> str:
                for k in ("mount_roll_rad", "mount_pitch_rad", "mount_yaw_rad"))
     frame = f"--sensor-frame {cfg.sensor_frame} " if cfg.sensor_frame != "flu" else ""
     return f"{frame}--mount-rpy-deg {r} {p} {y}"
+
+
+def node_advice(suggestion: dict[str, float]) -> str:
+    """The node's parameters that apply ``suggestion``: ROS parameters are radians (REP-103), given
+    to six digits, which keeps the degrees of :func:`advice_flags` to well under 0.001 deg."""
+    return "--ros-args " + " ".join(f"-p conditioning.{k}:={suggestion[k]:.6f}"
+                                    for k in ("mount_roll_rad", "mount_pitch_rad", "mount_yaw_rad"))
 
 
 def _forward_axis(suggestion: dict[str, float], cfg: ConditioningConfig) -> str:
@@ -452,18 +461,25 @@ def check(
     fk, fsign, _ = _axis_of(sensor_to_flu(cfg) @ u)
     pose = _POSE[(_AXES[fk], fsign)]
     flags = advice_flags(suggestion, cfg)
-    if forward_sensor is not None:
-        fa, fs_, _ = _axis_of(forward_sensor)
-        yaw_note = f" (forward is {'+' if fs_ > 0 else '-'}{_AXES[fa]} of the sensor, from the turns)"
-    else:
+    deg = flags.rsplit(" ", 3)[1:]
+
+    def yaw_note(yaw: str) -> str:
+        if forward_sensor is not None:
+            fa, fs_, _ = _axis_of(forward_sensor)
+            return f" (forward is {'+' if fs_ > 0 else '-'}{_AXES[fa]} of the sensor, from the turns)"
         # Gravity fixes roll and pitch only: the yaw is a question for the user, not a guess.
-        yaw_note = (f"; gravity cannot show the yaw: Y = {flags.rsplit(' ', 1)[-1]} keeps the configured one, "
-                    f"which takes {_forward_axis(suggestion, cfg)} of the sensor as forward. Is that the "
-                    "sensor axis pointing to the front of the vehicle? If not, change Y by the turn about up "
-                    "that brings it there")
-    message = f"{where}: it looks mounted {pose}; rerun with {flags}{yaw_note}"
+        return (f"; gravity cannot show the yaw: {yaw} keeps the configured one, which takes "
+                f"{_forward_axis(suggestion, cfg)} of the sensor as forward. Is that the sensor axis pointing to "
+                f"the front of the vehicle? If not, change {yaw.split(' ', 1)[0]} by the turn about up that brings it "
+                "there")
+
+    message = f"{where}: it looks mounted {pose}; rerun with {flags}{yaw_note(f'Y = {deg[2]}')}"
+    node_yaw = f"conditioning.mount_yaw_rad = {suggestion['mount_yaw_rad']:.6f} ({deg[2]} deg)"
+    node_message = (f"{where}: it looks mounted {pose}; restart the node with {node_advice(suggestion)} (roll "
+                    f"{deg[0]}, pitch {deg[1]}, yaw {deg[2]} deg; the same keys in its --params-file)"
+                    f"{yaw_note(node_yaw)}")
     return GravityCheck(u_t, uv_t, angle, False, axis, magnitude, message, suggestion, forward_sensor is not None,
-                        advice=flags)
+                        advice=flags, node_message=node_message)
 
 
 def check_record(

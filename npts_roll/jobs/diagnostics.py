@@ -238,7 +238,8 @@ class DiagnosticsEstimator:
         if pipeline.level_note and pipeline.level_note != self._level_logged:
             self._level_logged = pipeline.level_note
             report.log_info.append(f"conditioning.level {settings.conditioning.level}: {self._level_logged}")
-        gravity_warning = gravity_check.message if gravity_check is not None and not gravity_check.ok else ""
+        gravity_warning = ("" if gravity_check is None or gravity_check.ok
+                           else gravity_check.node_message or gravity_check.message)
         if gravity_warning and not self._gravity_warned:  # logged once per episode, WARN every tick
             report.log_warning.append(gravity_warning)
         self._gravity_warned = bool(gravity_warning)

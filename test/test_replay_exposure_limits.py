@@ -31,3 +31,12 @@ def test_offline_summary_has_the_exposure_limits(tmp_path: Path) -> None:
     assert lim["total_vdv_m_s175"] == pytest.approx((v["vdv_m_s175"] ** 4 + lat["vdv_m_s175"] ** 4) ** 0.25, rel=1e-9)
     assert lim["eu_zone"] in ("below_action", "above_action", "above_limit")
     assert "recumbent" in lim["k_factors"]
+    # campaign.csv carries the same figures under patient_* (batch/task.py summary_columns).
+    from npts_roll.batch.task import EXPOSURE_LIMIT_KEYS, summary_columns
+
+    cols = summary_columns(s, out / "psd.csv")
+    for key in ("total_vdv_m_s175", "time_to_action_s", "floor_to_patient_vertical_rms_ratio"):
+        assert key in EXPOSURE_LIMIT_KEYS
+    assert {f"patient_{k}": cols[f"patient_{k}"] for k in EXPOSURE_LIMIT_KEYS} == \
+        {f"patient_{k}": lim[k] for k in EXPOSURE_LIMIT_KEYS}
+    assert cols["patient_floor_to_patient_vertical_rms_ratio"] > 0

@@ -173,6 +173,8 @@ def test_body_gaps_bad_samples_and_late_stamps_start_segments_afresh(tmp_path: P
     # the two differ by a slowly decaying bias after it (time constant 3 s): within 1 %.
     np.testing.assert_allclose(est.h1[band], 0.5, atol=5e-3)
     assert np.all(est.coherence[band] > 0.999)
+    # The measured r.m.s. ratio of the band is the system's gain too.
+    assert res.summary["pairs"]["floor_to_npts_vertical"]["rms_ratio"] == pytest.approx(0.5, abs=5e-3)
     assert "floor_to_patient_vertical" in res.summary["not_measured"]
 
 

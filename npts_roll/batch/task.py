@@ -219,14 +219,14 @@ def psd_peaks(psd: Mapping[str, np.ndarray], peaks_hz: Mapping[str, Any], *, mea
 
 
 #: summary.json ``exposure_limits`` keys that campaign.csv carries, as ``patient_<key>``.
-EXPOSURE_LIMIT_KEYS = ("a8_m_s2", "eu_zone", "total_value_m_s2", "time_above_action_s",
-                       "npts_to_patient_vertical_rms_ratio")
+EXPOSURE_LIMIT_KEYS = ("a8_m_s2", "eu_zone", "total_value_m_s2", "total_vdv_m_s175", "time_above_action_s",
+                       "time_to_action_s", "npts_to_patient_vertical_rms_ratio", "floor_to_patient_vertical_rms_ratio")
 
 
 #: summary.json ``transmission`` pairs (measured H1) and the keys of each that campaign.csv carries,
 #: as ``transmission_<pair>_<key>``; ``transmission`` itself says "measured" or "not measured".
 TRANSMISSION_PAIRS = ("floor_to_npts_vertical", "floor_to_patient_vertical", "npts_to_patient_vertical")
-TRANSMISSION_KEYS = ("peak_hz", "peak_gain", "coherence_at_peak", "model_peak_hz")
+TRANSMISSION_KEYS = ("peak_hz", "peak_gain", "coherence_at_peak", "model_peak_hz", "rms_ratio")
 
 
 def transmission_columns(transmission: Any) -> dict[str, Any]:

@@ -43,6 +43,7 @@ from numba import njit
 
 from ..analysis.cross_spectra import CrossSpectra, TransferEstimate
 from ..analysis.spectra import WelchConfig
+from ..analysis.transmission import rms_ratio_from_energy
 from ..core.conditioning import ACCEPTED, CS_SIZE, ConditioningConfig, condition_start, condition_step, sensor_to_sae
 from ..core.errors import ParameterError
 from ..core.model import transmissibility
@@ -305,6 +306,14 @@ def _interpolation_summary(r: _BodyOnFloor, limit_hz: float) -> dict[str, Any]:
     }
 
 
+def _band_rms_ratio(est: TransferEstimate, in_band: np.ndarray) -> float | None:
+    """r.m.s. of the output over that of the input within ``in_band`` (None without the densities)."""
+    if est.gxx is None or est.gyy is None:
+        return None
+    ratio = rms_ratio_from_energy(float(np.nansum(est.gxx[in_band])), float(np.nansum(est.gyy[in_band])))
+    return ratio if math.isfinite(ratio) else None
+
+
 def pair_summary(est: TransferEstimate, model: np.ndarray, band: tuple[float, float]) -> dict[str, Any]:
     """One pair's figures: peak (over the reliable bins), coherence there, the model's peak, unreliable ranges."""
     f = est.freq_hz
@@ -324,6 +333,10 @@ def pair_summary(est: TransferEstimate, model: np.ndarray, band: tuple[float, fl
         "model_gain_at_peak": None if i is None else float(model[i]),
         "segments_averaged": est.n_segments,
         "band_hz": [band[0], band[1]],
+        # The r.m.s. ratio of the two verticals over band_hz (unweighted): sqrt(sum G_yy / sum G_xx)
+        # of the bins, Parseval over the same segments as H1 (the base-to-patient ratio of
+        # Gajendragadkar et al. 2000, measured; trip/current's is of the predictions, Wk-weighted).
+        "rms_ratio": _band_rms_ratio(est, in_band),
         "reliable_fraction": int(np.count_nonzero(reliable)) / max(int(np.count_nonzero(in_band)), 1),
         "unreliable_hz": unreliable[:MAX_RANGES],
         "unreliable_ranges_not_listed": max(len(unreliable) - MAX_RANGES, 0),

@@ -77,6 +77,7 @@ def test_the_table_lists_every_trip_with_its_figures_and_caveats(journal: tuple[
     assert "0:00:40" in row  # measured 40 s
     assert f"{p['a_w_rms_m_s2']:.3g}" in row and f"{p['vdv_m_s175']:.3g}" in row and f"{p['a8_m_s2']:.3g}" in row
     assert "3 node sessions" in row and "open (last written" in row
+    assert "/too_short" in row and "too short for a verdict" in row  # 40 s: under ISO 2631-1's 227 s
     assert "3 node sessions" not in rows[first]
 
 
@@ -94,6 +95,18 @@ def test_a_report_is_a_figure_and_json_with_the_journal_numbers(journal: tuple[P
     assert data["reference_values"]["action_a8_m_s2"] == 0.5 and data["reference_values"]["limit_vdv_m_s175"] == 21.0
     assert len(data["progress"]) == 3
     assert any("recumbent" in c for c in data["caveats"])
+    # The figure says the trip's own caveats in its red box and its PNG metadata (40 s: too short
+    # for a verdict; three sessions; still open), the notes every trip has only in its footer.
+    from PIL import Image
+
+    from npts_roll.jobs.report import CAVEATS_KEY
+
+    shown = json.loads(Image.open(out / f"trip_{second}.png").text[CAVEATS_KEY])
+    assert "3 node sessions" in shown and "too short for a verdict: provisional" not in shown  # said at length:
+    assert sum(c.startswith("only 40.0 s measured") for c in shown) == 1
+    assert any(c.startswith("open (last written") for c in shown)
+    assert not any("recumbent" in c for c in shown)
+    assert data["summary"]["patient"]["health_zone"] == "too_short"
     latest = _cli(str(jdir), "--report", "latest", "--out", str(tmp_path / "latest"))
     assert latest.returncode == 0 and (tmp_path / "latest" / f"trip_{second}.json").is_file()
 

@@ -261,10 +261,7 @@ class TripExposure:
         caveats = []
         if self.note:
             caveats.append(self.note)
-        caveats.append("ISO 2631-1 and Directive 2002/44/EC figures are for adults: indicators for a neonate, "
-                       "not a verdict")
-        caveats.append("total value over y and z only: the roll-plane model predicts no longitudinal (x) motion")
-        caveats.append(RECUMBENT_K_NOTE)
+        caveats.extend(STANDING_NOTES)
         gap_s = max(self.span_s - measured, 0.0)
         if self.restarts:
             caveats.append(f"{self.restarts} model restart(s): the weighting restarted at rest after each gap")
@@ -315,6 +312,14 @@ class TripExposure:
             },
             "caveats": caveats,
         }
+
+
+#: What every trip's figures stand on, listed in its caveats ahead of what is particular to it.
+STANDING_NOTES: Final = (
+    "ISO 2631-1 and Directive 2002/44/EC figures are for adults: indicators for a neonate, not a verdict",
+    "total value over y and z only: the roll-plane model predicts no longitudinal (x) motion",
+    RECUMBENT_K_NOTE,
+)
 
 
 def _health_zone(dose: AxisDose) -> str:

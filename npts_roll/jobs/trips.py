@@ -19,12 +19,18 @@ from ..analysis.exposure_limits import (
     EU_LIMIT_A8_M_S2,
     EU_LIMIT_VDV_M_S175,
 )
+from ..analysis.trip import STANDING_NOTES
 from ..core.errors import OutputError
 from ..io.journal import TripRecord
+from .report import CAVEATS_KEY, FigureHead
 
 #: Table columns: header, width.
 COLUMNS = (("id", 20), ("start (UTC)", 19), ("measured", 9), ("wall", 9), ("a_w m/s^2", 9), ("VDV m/s^1.75", 12),
            ("A(8) m/s^2", 10), ("zone", 22), ("caveats", 0))
+
+
+#: The table's note for a trip under ISO 2631-1's least duration (analysis.iso2631.MIN_DURATION_S).
+TOO_SHORT_NOTE = "too short for a verdict: provisional"
 
 
 def _utc(ns: int) -> str:
@@ -71,7 +77,17 @@ def caveats(record: TripRecord, *, now_ns: int | None = None) -> list[str]:
         out.append(f"band 0.5-{0.4 * min(rates):.3g} Hz")
     if not record.summary.get("measured_s"):
         out.append("nothing measured")
+    elif s.get("provisional"):
+        out.append(TOO_SHORT_NOTE)
     return out
+
+
+def figure_caveats(record: TripRecord) -> list[str]:
+    """What the trip's figure shows in its red box: the table's notes and the trip's own caveats,
+    without the standing notes every trip has (those are the figure's footer)."""
+    own = [c for c in record.summary.get("caveats", []) if c not in STANDING_NOTES]
+    # The table's short "too short" note is said at length among the trip's own.
+    return [c for c in caveats(record) if c != TOO_SHORT_NOTE or not any("clause 5.5" in o for o in own)] + own
 
 
 def table(records: list[TripRecord], *, now_ns: int | None = None) -> str:
@@ -145,8 +161,17 @@ def _figure(record: TripRecord, progress: list[dict[str, float]], path: Path) ->
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(8.27, 7.0), dpi=110)
-    FigureCanvasAgg(fig)
+    p = record.summary.get("patient", {})
+    title = (f"Trip {record.id} ({record.state}): measured {_duration(record.measured_s)}, "
+             f"A(8) {_num(p.get('a8_m_s2'))} m/s², VDV {_num(p.get('vdv_m_s175'))} m/s¹·⁷⁵, "
+             f"{p.get('eu_zone', '-')}, health zone {p.get('health_zone', '-')}")
+    shown = figure_caveats(record)
+    head = FigureHead(title, shown)
+    height_in = 7.0 + head.top_in
+    fig = Figure(figsize=(8.27, height_in), dpi=110)
+    canvas = FigureCanvasAgg(fig)
+    head.draw(fig)
+    fig.subplots_adjust(top=1.0 - head.top_in / height_in, bottom=0.9 / height_in, hspace=0.15)
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
     t_min = [p["measured_s"] / 60.0 for p in progress]
     ax1.plot(t_min, [p["a8_m_s2"] for p in progress], label="A(8) (highest patient axis)")
@@ -161,10 +186,6 @@ def _figure(record: TripRecord, progress: list[dict[str, float]], path: Path) ->
     ax2.set_ylabel("m/s¹·⁷⁵")
     ax2.set_xlabel("measured time [min] (gaps removed)")
     ax2.legend(fontsize=7, loc="upper left")
-    p = record.summary.get("patient", {})
-    fig.suptitle(f"Trip {record.id} ({record.state}): measured {_duration(record.measured_s)}, "
-                 f"A(8) {_num(p.get('a8_m_s2'))} m/s², VDV {_num(p.get('vdv_m_s175'))}, "
-                 f"{p.get('eu_zone', '-')}", fontsize=9)
-    fig.text(0.01, 0.005, "Adult reference values (Directive 2002/44/EC, ISO 2631-1): indicators for a neonate, "
-             "not a verdict", fontsize=6)
-    fig.savefig(path)
+    fig.text(0.01, 0.005, "\n".join(STANDING_NOTES), fontsize=6, va="bottom")
+    # PNG tEXt chunks, as report.png's: the caveats travel with the image.
+    canvas.print_png(path, metadata={"Title": title, CAVEATS_KEY: json.dumps(shown)})

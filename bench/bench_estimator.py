@@ -13,7 +13,8 @@ the paper's; the estimator sees the floor IMU and the NPTS IMU (and, in one row,
 * a 20 % step of K halfway through a record: the delay of the fit diagnostic's first warning
   (target within 10 s) and the error of K at the end against the new value;
 * cost per floor sample in the node's shape (one ``Pipeline.push`` and the estimator's
-  ``push_measured`` / ``push_floor`` / ``take``), beside ``Pipeline.push`` alone: median and p99
+  ``push_measured`` / ``push_floor`` / ``take``, and the live measured transmission's
+  ``push_body`` / ``push_floor``), beside ``Pipeline.push`` alone: median and p99
   microseconds, and the share of one core at 1 kHz.
 
     .venv/bin/python bench/bench_estimator.py            # 60 s records
@@ -30,9 +31,12 @@ import time
 import numpy as np
 
 from npts_roll.analysis.iso2631 import WeightingFilter
+from npts_roll.analysis.live_transmission import LiveTransmission
+from npts_roll.analysis.spectra import WelchConfig
+from npts_roll.core.conditioning import ACCEPTED
 from npts_roll.core.estimator import COL_PARAM, PARAM_NAMES, Estimator, EstimatorConfig, fit_track
 from npts_roll.core.params import RollParams
-from npts_roll.core.pipeline import N_COLS, Pipeline, Predictions
+from npts_roll.core.pipeline import COL_W, N_COLS, Pipeline, Predictions
 from npts_roll.sim.road_test import RoadTest, road_test
 
 DEFAULT = RollParams()
@@ -153,6 +157,8 @@ def cost(seconds: float, rate_hz: float) -> None:
         pipe = Pipeline()
         est = None if label == "pipeline" else Estimator(config=EstimatorConfig(
             measure=("npts",), update_rate_hz=rate_hz if label.endswith("Hz") else 0.0))
+        tx = LiveTransmission(WelchConfig.matlab(1000.0, n_segments=30), ["npts"], window_segments=30,
+                              max_delay_ns=50_000_000)
         lat = np.zeros(f.stamp_ns.size)
         stamp1 = np.zeros(1, dtype=np.int64)
         code1 = np.zeros(1, dtype=np.int8)
@@ -161,13 +167,16 @@ def cost(seconds: float, rate_hz: float) -> None:
             t0 = time.perf_counter_ns()
             code, row = pipe.push(int(f.stamp_ns[i]), f.acc[i], f.gyro[i])
             if est is not None:
-                # As the node does (ros/estimation.py): a measured sample, then the rows it releases.
-                est.push_measured("npts", int(n.stamp_ns[i]), n.acc[i], n.gyro[i])
+                # As the node does (ros/estimation.py): a measured sample, then the rows it releases,
+                # each sample also into the live measured transmission.
+                m_code = est.push_measured("npts", int(n.stamp_ns[i]), n.acc[i], n.gyro[i])
+                tx.push_body("npts", int(n.stamp_ns[i]), float(est.last_conditioned()[1]) if m_code == ACCEPTED else None)
                 est.push_floor(no_t, no_c, no_rows)
                 est.take()
                 if row is not None:
                     stamp1[0] = f.stamp_ns[i]
                     code1[0] = code
+                    tx.push_floor(int(f.stamp_ns[i]), float(row[COL_W.start]), code != ACCEPTED)
                     est.push_floor(stamp1, code1, row.reshape(1, N_COLS))
                 est.take()
             lat[i] = (time.perf_counter_ns() - t0) * 1e-3

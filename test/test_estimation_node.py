@@ -215,3 +215,69 @@ def test_the_measured_imu_is_taken_by_the_floor_imus_path_and_gives_the_offline_
     assert np.array_equal(t[idx], stamps)
     assert_allclose([client.patient[s].accel.linear.z for s in stamps], offline.patient_vertical_m_s2[idx],
                     rtol=0.0, atol=1e-9)
+
+
+def test_the_measured_transmission_finds_the_vehicles_resonance_not_the_models(harness: Harness) -> None:
+    """In this process, over DDS: a road test whose NPTS is stiffer than the node's model (TRUTH):
+    transmission/measured puts the floor-to-NPTS peak where TRUTH's transmissibility has it, with
+    the model's own peak beside it, and the pairs with the unmeasured patient IMU are NaN."""
+    from rclpy.parameter import Parameter
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+
+    from npts_roll.core.model import transmissibility
+    from npts_roll.ros.node import RollNode
+
+    ns = f"/t_est_tx_{next(_NS)}"
+    rt = road_test(TRUTH, duration_s=40.0, rate_hz=200.0, seed=11)  # about 38 segments of 2 s: 20 kept
+    node = RollNode(context=harness.context, namespace=ns,
+                    parameter_overrides=[Parameter("imu_qos_reliability", value="reliable"),
+                                         Parameter("imu_qos_depth", value=5000),
+                                         Parameter("max_lag_s", value=0.0),
+                                         Parameter("psd.nperseg", value=400), Parameter("psd.noverlap", value=200),
+                                         Parameter("psd.nfft", value=400), Parameter("psd.n_segments", value=20),
+                                         Parameter("estimation.measure", value="npts/imu"),
+                                         Parameter("estimation.max_delay_s", value=5.0)])
+    harness.executor.add_node(node)
+    client = EstimateClient(harness, ns)
+    seen: list[Any] = []
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    sub = harness.node.create_subscription(JointState, f"{ns}/{topics.TRANSMISSION_MEASURED}", seen.append, latched)
+    n = rt.floor.stamp_ns.size
+
+    def settled() -> bool:
+        if not seen:
+            return False
+        v = dict(zip(seen[-1].name, seen[-1].position, strict=True))
+        return v["floor_to_npts_vertical.segments_averaged"] >= 20
+    try:
+        harness.spin_until(lambda: client.floor_pub.get_subscription_count() >= 1
+                           and client.npts_imu_pub.get_subscription_count() >= 1, START_TIMEOUT_S, "discovery")
+        for lo in range(0, n, 100):
+            client.publish(client.npts_imu_pub, rt.npts, lo, min(n, lo + 100))
+            client.publish(client.floor_pub, rt.floor, lo, min(n, lo + 100))
+            harness.executor.spin_once(timeout_sec=0.0)
+        harness.spin_until(settled, 120.0, "transmission/measured over 20 segments")
+        tx = node.estimation.transmission  # type: ignore[union-attr]
+        assert tx is not None
+    finally:
+        harness.node.destroy_subscription(sub)
+        client.close()
+        harness.executor.remove_node(node)
+        node.destroy_node()
+    msg = seen[-1]
+    assert list(msg.name) == list(topics.TRANSMISSION_NAMES) and msg.header.frame_id == topics.NPTS_FRAME
+    v = dict(zip(msg.name, msg.position, strict=True))
+    freq = tx.config.freq_hz()
+    band = (freq >= 0.5) & (freq <= 0.4 * 200.0)
+    true_peak = float(freq[band][np.argmax(transmissibility(TRUTH, freq)["npts_vertical"][band])])
+    model_peak = float(freq[band][np.argmax(transmissibility(RollParams(), freq)["npts_vertical"][band])])
+    resolution = 200.0 / 400
+    assert true_peak - model_peak >= 2 * resolution  # the stiffer vehicle is told apart from the model
+    assert abs(v["floor_to_npts_vertical.peak_hz"] - true_peak) <= resolution, v
+    assert v["floor_to_npts_vertical.model_peak_hz"] == pytest.approx(model_peak)
+    assert v["floor_to_npts_vertical.coherence_at_peak"] >= 0.8
+    assert 0.5 < v["floor_to_npts_vertical.rms_ratio"] < 3.0
+    assert v["floor_to_npts_vertical.band_max_hz"] == pytest.approx(80.0)  # on the floor's stamps: no interpolation
+    for pair in ("floor_to_patient_vertical", "npts_to_patient_vertical"):
+        assert all(np.isnan(v[f"{pair}.{k}"]) for k in topics.TRANSMISSION_KEYS)

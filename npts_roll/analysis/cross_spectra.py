@@ -199,3 +199,15 @@ class CrossSpectra:
         mean = total / self._count
         return TransferEstimate.from_spectra(self._freq_hz, mean[0].real.copy(), mean[1].real.copy(), mean[2].copy(),
                                              self._count)
+
+
+def push_runs(acc: CrossSpectra, x: np.ndarray, y: np.ndarray, valid: np.ndarray, restart: np.ndarray) -> None:
+    """Push the runs of valid samples of ``x`` and ``y``; an invalid sample or a restart (a model
+    restart, a gap) starts the segments afresh, so no segment spans it."""
+    lo = 0
+    for b in [*np.flatnonzero(~valid | restart).tolist(), x.size]:
+        if b > lo:
+            acc.push(x[lo:b], y[lo:b])
+        if b < x.size:
+            acc.restart()
+            lo = b + 1 if not valid[b] else b  # a restart sample itself is valid: it opens the next run

@@ -34,6 +34,14 @@ from .spectra import WelchConfig, as_finite_samples
 __all__ = ["TransferEstimate", "h1_transfer", "rms_ratio", "rms_ratio_from_energy"]
 
 
+#: The measured transmission's pairs, input -> output (offline ``npts_roll.jobs.transmission``, live
+#: :mod:`npts_roll.analysis.live_transmission`).
+PAIRS: dict[str, tuple[str, str]] = {
+    "floor_to_npts_vertical": ("floor", "npts"),
+    "floor_to_patient_vertical": ("floor", "patient"),
+    "npts_to_patient_vertical": ("npts", "patient"),
+}
+
 def rms_ratio(x_in: ArrayLike, y_out: ArrayLike) -> float:
     """``rms(y) / rms(x)`` of two records of the same length (mean kept: pass zero-mean records)."""
     x = as_finite_samples(x_in, "rms_ratio input", consequence="the ratio would be NaN")

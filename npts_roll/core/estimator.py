@@ -370,6 +370,11 @@ class Estimator:
         self._condition(site, t, a, g, st, y)
         return int(st[0])
 
+    def last_conditioned(self) -> np.ndarray:
+        """The conditioned (lateral, vertical, roll rate) of the last :meth:`push_measured` sample
+        (horizontal frame, SAE, as the floor's inputs), valid where its status was ACCEPTED."""
+        return self._one[4][0]
+
     def push_measured_batch(self, site: str, stamp_ns: np.ndarray, linear_acceleration: np.ndarray,
                             angular_velocity: np.ndarray) -> np.ndarray:
         """Many samples of the IMU at ``site`` in arrival order; returns their status codes."""

@@ -334,6 +334,8 @@ MEASURED_IMUS: Final[Mapping[str, str]] = {NPTS_IMU: "npts", PATIENT_IMU: "patie
 ESTIMATE_NPTS_ACCEL: Final = "estimate/npts/accel"
 ESTIMATE_PATIENT_ACCEL: Final = "estimate/patient/accel"
 ESTIMATE_PARAMETERS: Final = "estimate/parameters"
+#: The measured transmission from the body IMUs, rolling (docs/topics.md, "Estimation").
+TRANSMISSION_MEASURED: Final = "transmission/measured"
 #: Topics the node adds when it estimates, with their types.
 ESTIMATION_TYPES: Final[Mapping[str, str]] = {
     NPTS_IMU: IMU_TYPE,
@@ -341,7 +343,15 @@ ESTIMATION_TYPES: Final[Mapping[str, str]] = {
     ESTIMATE_NPTS_ACCEL: ACCEL_TYPE,
     ESTIMATE_PATIENT_ACCEL: ACCEL_TYPE,
     ESTIMATE_PARAMETERS: METRICS_TYPE,
+    TRANSMISSION_MEASURED: METRICS_TYPE,
 }
+#: ``transmission/measured`` pairs and, per pair, its figures (``<pair>.<key>``, NaN where the
+#: pair is not measured or has no reliable bin), as summary.json ``transmission`` words them.
+TRANSMISSION_PAIRS: Final = ("floor_to_npts_vertical", "floor_to_patient_vertical", "npts_to_patient_vertical")
+TRANSMISSION_KEYS: Final = ("peak_hz", "peak_gain", "peak_phase_deg", "coherence_at_peak", "rms_ratio",
+                            "model_peak_hz", "model_gain_at_peak", "reliable_fraction", "segments_averaged",
+                            "band_max_hz")
+TRANSMISSION_NAMES: Final = tuple(f"{pair}.{key}" for pair in TRANSMISSION_PAIRS for key in TRANSMISSION_KEYS)
 #: Name of the estimator's entry in ``/diagnostics`` after ``<node name>: ``.
 ESTIMATION_DIAGNOSTIC_SUFFIX: Final = "estimation"
 

@@ -41,8 +41,9 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from ..analysis.cross_spectra import CrossSpectra, TransferEstimate
+from ..analysis.cross_spectra import CrossSpectra, TransferEstimate, push_runs
 from ..analysis.spectra import WelchConfig
+from ..analysis.transmission import PAIRS as PAIRS
 from ..analysis.transmission import rms_ratio_from_energy
 from ..core.conditioning import ACCEPTED, CS_SIZE, ConditioningConfig, condition_start, condition_step, sensor_to_sae
 from ..core.errors import ParameterError
@@ -79,11 +80,6 @@ def interpolation_band_limit_hz(q_max: float, period_ns: float) -> float:
     return math.acos(max(cos_min, -1.0)) / (2.0 * math.pi * period_ns * 1e-9)
 
 SITES = {"npts": "/npts/imu", "patient": "/patient/imu"}
-PAIRS: dict[str, tuple[str, str]] = {
-    "floor_to_npts_vertical": ("floor", "npts"),
-    "floor_to_patient_vertical": ("floor", "patient"),
-    "npts_to_patient_vertical": ("npts", "patient"),
-}
 NOT_MEASURED = "not measured"
 
 
@@ -228,19 +224,6 @@ def _first_pass(spill: Spill, chunk_samples: int, rot: np.ndarray) -> tuple[int,
     except ParameterError:  # stamps that never increase: no rate, no interpolation
         return n, total / n, math.nan
     return n, total / n, 1e9 / rate.rate_hz
-
-
-def _push_valid(acc: CrossSpectra, x: np.ndarray, y: np.ndarray, valid: np.ndarray, restart: np.ndarray) -> None:
-    """Push the runs of valid samples; an invalid sample or a restart starts the segments afresh."""
-    breaks = np.flatnonzero(~valid | restart)
-    lo = 0
-    for b in [*breaks.tolist(), x.size]:
-        if b > lo:
-            acc.push(x[lo:b], y[lo:b])
-        if b < x.size:
-            acc.restart()
-            lo = b + 1 if not valid[b] else b  # a restart sample itself is valid: it opens the next run
-    return
 
 
 @dataclass
@@ -402,7 +385,7 @@ def measured_transmission(
             series[site] = (highpass[site](v, t, ok, restart), ok)
         for name, (a, b) in pairs.items():
             (x, ok_x), (y, ok_y) = series[a], series[b]
-            _push_valid(accs[name], x, y, ok_x & ok_y, restart)
+            push_runs(accs[name], x, y, ok_x & ok_y, restart)
     # The band both IMUs measured: below the slower one's anti-alias corner (0.4 of its rate).
     fs_body = 1e9 / float(max(periods))
     band = (PEAK_FMIN_HZ, 0.4 * min(config.fs_hz, fs_body))

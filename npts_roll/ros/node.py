@@ -99,6 +99,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import Imu, JointState
 
+from ..analysis.spectra import WelchConfig
 from ..core.errors import NptsRollError, ParameterError
 from ..core.params import ROS_PREFIX
 from ..core.pipeline import N_COLS, Counters, Pipeline, Predictions
@@ -254,7 +255,7 @@ class RollNode(Node):
         # Online estimation (estimation.measure): its own module; None leaves the node as it was.
         self.estimation = None if s.estimation is None else EstimationPath(
             self, s, imu_qos=imu_qos, out_qos=out_qos, low_qos=low_qos, locked=self._locked, out_cols=self._out_cols,
-            imu_group=group, stopped=lambda: self._input_stopped)
+            imu_group=group, stopped=lambda: self._input_stopped, welch=self._rolling_welch)
 
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._psd_timer = self.create_timer(1.0 / s.psd_rate_hz, self._on_psd_timer, clock=self._steady)
@@ -483,6 +484,11 @@ class RollNode(Node):
 
     # --- spectra, metrics and diagnostics --------------------------------------------------------
 
+    def _rolling_welch(self) -> WelchConfig | None:
+        """The rolling PSDs' Welch settings, once the monitor knows the floor's rate."""
+        monitor = self.spectra.monitor
+        return monitor.welch if monitor is not None else None
+
     def _on_psd_timer(self) -> None:
         self.spectra.publish(self.diag.last_stamp_ns)
 
@@ -496,6 +502,7 @@ class RollNode(Node):
         if self.estimation is not None:
             array.status.append(self.estimation.diagnostic(self.get_fully_qualified_name().lstrip("/")))
             self.estimation.publish_parameters()
+            self.estimation.publish_transmission()
         self._diag_pub.publish(array)
 
     def _diag_status(self) -> DiagnosticStatus:

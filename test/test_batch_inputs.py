@@ -8,6 +8,7 @@ What runs on a cluster is in test_batch.py.
 from __future__ import annotations
 
 import csv
+import math
 import os
 import subprocess
 import sys
@@ -67,6 +68,24 @@ def test_a_column_named_by_the_last_part_of_a_parameter_sets_it(tmp_path: Path) 
     assert entry.labels == {"road": "arterial"}
     assert entry.overrides == {"conditioning.mount_roll_rad": 1.5708, "conditioning.sensor_frame": "frd",
                                "iso.exposure_duration_s": 3600.0}
+
+
+def test_a_mounting_column_in_degrees_sets_the_radian_parameter(tmp_path: Path) -> None:
+    # Degrees, as the command line takes angles (--mount-rpy-deg): mount_roll_deg is mount_roll_rad.
+    fake_bag(tmp_path / "drive")
+    manifest = tmp_path / "m.csv"
+    manifest.write_text("path,mount_roll_deg,conditioning.mount_yaw_deg,estimation.npts_imu.mount_pitch_deg\n"
+                        "drive,90,-45,1.5\n")
+    [entry] = collect([str(manifest)])
+    assert entry.overrides == pytest.approx({"conditioning.mount_roll_rad": math.pi / 2,
+                                             "conditioning.mount_yaw_rad": -math.pi / 4,
+                                             "estimation.npts_imu.mount_pitch_rad": math.radians(1.5)})
+    manifest.write_text("path,mount_roll_deg\ndrive,ninety\n")
+    with pytest.raises(ParameterError, match="column mount_roll_deg is an angle in degrees, got 'ninety'"):
+        collect([str(manifest)])
+    manifest.write_text("path,mount_roll_rad,mount_roll_deg\ndrive,1,57\n")
+    with pytest.raises(ParameterError, match=r"two columns set conditioning\.mount_roll_rad"):
+        collect([str(manifest)])
 
 
 @pytest.mark.parametrize(("header", "message"), [

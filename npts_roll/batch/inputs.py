@@ -35,6 +35,7 @@ import csv
 import difflib
 import hashlib
 import json
+import math
 import re
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
@@ -122,6 +123,19 @@ def _walk(directory: Path, skip: Path | None) -> Iterable[Path]:
             yield entry
 
 
+#: A manifest column ending so names the ``_rad`` parameter of the same name, in degrees (as the
+#: command line takes angles: ``mount_roll_deg`` for ``conditioning.mount_roll_rad``).
+DEGREE_SUFFIX = "_deg"
+
+
+def _degree_parameter(column: str, where: str) -> str | None:
+    """The ``_rad`` parameter a ``_deg`` column names, or None."""
+    if not column.endswith(DEGREE_SUFFIX):
+        return None
+    param = _known_parameter(column[: -len(DEGREE_SUFFIX)] + "_rad", where)
+    return param if param is not None and param.endswith("_rad") else None
+
+
 def _known_parameter(column: str, where: str) -> str | None:
     """The node's parameter a manifest column names, or None for a label.
 
@@ -178,7 +192,9 @@ def read_manifest(path: Path) -> list[Entry]:
 def _manifest_rows(path: Path, reader: csv.DictReader[str], header: list[str]) -> list[Entry]:
     base = path.parent
     lower = {h.lower(): h for h in header}
-    params = {h: _known_parameter(h, f"manifest {path}") for h in header if h.lower() not in SPECIAL_COLUMNS}
+    params = {h: _degree_parameter(h, f"manifest {path}") or _known_parameter(h, f"manifest {path}")
+              for h in header if h.lower() not in SPECIAL_COLUMNS}
+    in_degrees = {h for h in params if _degree_parameter(h, f"manifest {path}") is not None}
     targets = [p for p in params.values() if p is not None]
     twice = sorted({p for p in targets if targets.count(p) > 1})
     if twice:
@@ -201,6 +217,11 @@ def _manifest_rows(path: Path, reader: csv.DictReader[str], header: list[str]) -
             param = params[column]
             if param is None:
                 labels[column] = text
+            elif text and column in in_degrees:
+                try:
+                    overrides[param] = math.radians(float(text))
+                except ValueError:
+                    raise ParameterError(f"{where}: column {column} is an angle in degrees, got {text!r}") from None
             elif text:
                 overrides[param] = parse_value(text)
         short = {p: c for c, p in params.items() if p is not None and c != p and ROS_PREFIX + c != p

@@ -83,6 +83,9 @@ def test_a_mounting_column_in_degrees_sets_the_radian_parameter(tmp_path: Path) 
     manifest.write_text("path,mount_roll_deg\ndrive,ninety\n")
     with pytest.raises(ParameterError, match="column mount_roll_deg is an angle in degrees, got 'ninety'"):
         collect([str(manifest)])
+    manifest.write_text("path,mount_roll_deg\ndrive,400\n")
+    with pytest.raises(ParameterError, match=r"must be within \+-360 deg, got 400"):
+        collect([str(manifest)])
     manifest.write_text("path,mount_roll_rad,mount_roll_deg\ndrive,1,57\n")
     with pytest.raises(ParameterError, match=r"two columns set conditioning\.mount_roll_rad"):
         collect([str(manifest)])

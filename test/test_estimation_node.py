@@ -258,8 +258,9 @@ def test_the_measured_transmission_finds_the_vehicles_resonance_not_the_models(h
             client.publish(client.floor_pub, rt.floor, lo, min(n, lo + 100))
             harness.executor.spin_once(timeout_sec=0.0)
         harness.spin_until(settled, 120.0, "transmission/measured over 20 segments")
-        tx = node.estimation.transmission  # type: ignore[union-attr]
+        tx = node.estimation.transmission.live  # type: ignore[union-attr]
         assert tx is not None
+        diag = node.estimation.transmission.diagnostic_values()  # type: ignore[union-attr]
     finally:
         harness.node.destroy_subscription(sub)
         client.close()
@@ -281,3 +282,17 @@ def test_the_measured_transmission_finds_the_vehicles_resonance_not_the_models(h
     assert v["floor_to_npts_vertical.band_max_hz"] == pytest.approx(80.0)  # on the floor's stamps: no interpolation
     for pair in ("floor_to_patient_vertical", "npts_to_patient_vertical"):
         assert all(np.isnan(v[f"{pair}.{k}"]) for k in topics.TRANSMISSION_KEYS)
+    assert diag["transmission"] == "measured over the last 20 segments"
+    assert int(diag["transmission.floor_rows"]) > 0 and diag["transmission.npts_dropped"] == "0"
+
+
+def test_a_body_imu_high_passed_unlike_the_floor_is_not_measured_and_says_why() -> None:
+    from npts_roll.jobs.settings import Settings
+    from npts_roll.ros.transmission import TransmissionPath
+
+    same = Settings.from_values({"estimation.measure": "npts/imu"})
+    assert TransmissionPath._settings_note(same) == ""
+    other = Settings.from_values({"estimation.measure": "npts/imu", "estimation.npts_imu.highpass_hz": 0.5})
+    note = TransmissionPath._settings_note(other)
+    assert note.startswith("not measured: estimation.npts_imu.highpass_hz 0.5 Hz is not the floor's "
+                           "conditioning.highpass_hz 0.05 Hz")

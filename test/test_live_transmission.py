@@ -95,6 +95,23 @@ def test_a_body_gap_a_rejected_sample_and_a_floor_restart_start_segments_afresh(
     np.testing.assert_allclose(est.gain[1:], 0.5, atol=1e-9)
 
 
+def test_a_repeated_or_late_body_stamp_is_dropped_without_breaking_the_segments() -> None:
+    n = 4000
+    t = T0 + np.arange(n, dtype=np.int64) * PERIOD_NS
+    x = _signal(n, seed=2)
+    tx = LiveTransmission(CONFIG, ["npts"], window_segments=1000, max_delay_ns=10**12)
+    for i in range(n):
+        tx.push_body("npts", int(t[i]), 0.5 * float(x[i]))
+        if i % 500 == 499:  # a driver that repeats a stamp now and then, and one from the past
+            tx.push_body("npts", int(t[i]), 9.0)
+            tx.push_body("npts", int(t[i - 3]), 9.0)
+        tx.push_floor(int(t[i]), float(x[i]), False)
+    est = tx.estimates()["floor_to_npts_vertical"]
+    assert tx.body_dropped("npts") == 2 * (n // 500)
+    assert est.n_segments == 1 + (tx.floor_rows - 400) // 200  # one run: nothing broke it
+    np.testing.assert_allclose(est.gain[1:], 0.5, atol=1e-9)
+
+
 def test_only_known_sites_are_measured() -> None:
     with pytest.raises(Exception, match="npts and/or patient"):
         LiveTransmission(CONFIG, ["wheel"], window_segments=4, max_delay_ns=0)

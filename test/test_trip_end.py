@@ -159,11 +159,31 @@ def test_the_button_ends_the_trip_only_for_the_dashboards_own_page_and_logs_who_
     answer = json.loads(body)
     assert status == 200 and answer["success"] is True and f"trip {trip_id} ended" in answer["message"]
     assert vehicle.trip(trip_id).state == "ended"
-    # A second tap at once is held back, whatever the node would say.
-    status, body = button.post("/trip/end", {**header, "Origin": _origin(button)})
-    assert status == 429 and "wait" in json.loads(body)["message"]
+    button.proc.wait_for(f"trip {trip_id} ended", 10.0)
     audit = [line for line in button.proc.lines if "trip end asked by 127.0.0.1" in line]
     assert len(audit) == 1 and trip_id in audit[0] and "(loopback)" in audit[0]
+    # A second tap at once is held back, whatever the node would say, and logged as such.
+    status, body = button.post("/trip/end", {**header, "Origin": _origin(button)})
+    assert status == 429 and "wait" in json.loads(body)["message"]
+    button.proc.wait_for("held back, one was ended", 10.0)
+
+
+def test_no_other_site_gets_a_preflight_or_a_blind_post_through(button: Page) -> None:
+    # The action header is what keeps another site's page out: its fetch with that header needs a
+    # CORS preflight, which must never be granted; without the header, or as a cross-site request
+    # with no Origin (Sec-Fetch-Site), it is refused.
+    import http.client
+
+    conn = http.client.HTTPConnection("localhost", button.port, timeout=30)
+    conn.request("OPTIONS", "/trip/end", headers={"Origin": "http://evil.example",
+                                                  "Access-Control-Request-Method": "POST",
+                                                  "Access-Control-Request-Headers": "x-npts-roll-action"})
+    response = conn.getresponse()
+    response.read()
+    assert response.status >= 400
+    assert not any(k.lower().startswith("access-control-allow") for k, _ in response.getheaders())
+    status, _ = button.post("/trip/end", {"X-Npts-Roll-Action": "end-trip", "Sec-Fetch-Site": "cross-site"})
+    assert status == 403
 
 
 def test_without_allow_trip_end_there_is_no_button_and_no_way_in(vehicle: Vehicle) -> None:

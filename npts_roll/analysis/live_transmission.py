@@ -34,10 +34,8 @@ import numpy as np
 from ..core.errors import ParameterError
 from .cross_spectra import CrossSpectra, TransferEstimate, push_runs
 from .spectra import WelchConfig
-from .transmission import PAIRS
+from .transmission import MAX_GAP_PERIODS, ON_STAMP_FRACTION, PAIRS
 
-#: Body samples farther apart than this many body periods are a gap (as offline).
-MAX_GAP_PERIODS: Final = 1.5
 #: Stamps whose median spacing is taken as a body IMU's period.
 PERIOD_SAMPLES: Final = 64
 #: Floor rows gathered before they are pushed to the spectra (one numpy push per pair, not per row).
@@ -54,6 +52,7 @@ class _Body:
         self.last_ns = -1
         self.run = 0
         self.restart_next = True
+        self.dropped = 0
         self._diffs: list[int] = []
         self.period_ns = math.nan
         #: Largest w (1 - w) of the interpolations made (0: every floor stamp on a body stamp).
@@ -61,7 +60,7 @@ class _Body:
 
     def push(self, t_ns: int, value: float) -> None:
         if self.last_ns >= 0 and t_ns <= self.last_ns:
-            self.restart_next = True  # out of order or repeated: dropped, and nothing bridges it
+            self.dropped += 1  # out of order or repeated: dropped, as its conditioning drops it
             return
         if self.last_ns >= 0 and len(self._diffs) < PERIOD_SAMPLES:
             self._diffs.append(t_ns - self.last_ns)
@@ -95,7 +94,8 @@ class _Body:
         if run1 != run or t1 - t0 > self.max_gap_ns():
             return None
         w = (t_ns - t0) / (t1 - t0)
-        self.q_max = max(self.q_max, w * (1.0 - w))
+        if min(w, 1.0 - w) * (t1 - t0) >= ON_STAMP_FRACTION * self.period_ns:  # not a rounded body stamp
+            self.q_max = max(self.q_max, w * (1.0 - w))
         return v0 + w * (v1 - v0), run
 
 
@@ -133,7 +133,9 @@ class LiveTransmission:
 
     def push_body(self, site: str, t_ns: int, vertical_m_s2: float | None) -> None:
         """One sample of a body IMU on the floor's clock: its conditioned vertical, or None where its
-        conditioning did not answer it (a rejected sample or a restart: nothing bridges it)."""
+        conditioning restarted (a gap or a stamp that went back: nothing bridges it). A sample its
+        conditioning rejected is not pushed at all: the gap rule says whether the floor stamps
+        around it get a value."""
         body = self._bodies[site]
         if vertical_m_s2 is None or not math.isfinite(vertical_m_s2):
             body.restart_next = True
@@ -189,6 +191,10 @@ class LiveTransmission:
     def body_period_ns(self, site: str) -> float:
         """The body IMU's period [ns] (NaN before :data:`PERIOD_SAMPLES` stamps)."""
         return self._bodies[site].period_ns
+
+    def body_dropped(self, site: str) -> int:
+        """Body samples dropped for a stamp at or before the last one."""
+        return self._bodies[site].dropped
 
     def body_q_max(self, site: str) -> float:
         """The largest ``w (1 - w)`` of the body's interpolations (bounds its low-pass, as offline)."""

@@ -23,6 +23,7 @@ predicted series, which is a property of the model, not a measurement (say which
 from __future__ import annotations
 
 import math
+from typing import Final
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -33,6 +34,12 @@ from .spectra import WelchConfig, as_finite_samples
 
 __all__ = ["TransferEstimate", "h1_transfer", "rms_ratio", "rms_ratio_from_energy"]
 
+
+#: Body samples farther apart than this many sample periods are a gap (one missing sample is one):
+#: the floor stamps between them have no body value. 1.5 allows a jitter of half a period.
+MAX_GAP_PERIODS: Final = 1.5
+#: A floor stamp within this fraction of a body period of a body stamp is on it (stamp rounding).
+ON_STAMP_FRACTION: Final = 1e-3
 
 #: The measured transmission's pairs, input -> output (offline ``npts_roll.jobs.transmission``, live
 #: :mod:`npts_roll.analysis.live_transmission`).

@@ -335,9 +335,6 @@ def _health_zone(dose: AxisDose) -> str:
     return "below" if value < lo else "caution" if value <= hi else "above"
 
 
-#: Health zone codes as the trip/current topic publishes them (index; new codes go at the end).
-HEALTH_ZONES: Final = ("none", "below", "caution", "above", "too_short")
-EU_ZONES: Final = ("below_action", "above_action", "above_limit")
 
 
 def record_exposure_limits(pred: Predictions, fs_hz: float,

@@ -219,9 +219,12 @@ def _manifest_rows(path: Path, reader: csv.DictReader[str], header: list[str]) -
                 labels[column] = text
             elif text and column in in_degrees:
                 try:
-                    overrides[param] = math.radians(float(text))
+                    degrees = float(text)
                 except ValueError:
                     raise ParameterError(f"{where}: column {column} is an angle in degrees, got {text!r}") from None
+                if not (math.isfinite(degrees) and abs(degrees) <= 360.0):
+                    raise ParameterError(f"{where}: column {column} must be within +-360 deg, got {text}")
+                overrides[param] = math.radians(degrees)
             elif text:
                 overrides[param] = parse_value(text)
         short = {p: c for c, p in params.items() if p is not None and c != p and ROS_PREFIX + c != p

@@ -35,6 +35,7 @@ from .. import __version__
 from ..analysis.identify import DEFAULT_FREE, FitConfig
 from ..analysis.monitoring import SPECTRA
 from ..analysis.time_history import ShockSettings
+from ..analysis.transmission import PAIRS
 from ..core.errors import NptsRollError
 from ..io.csvio import CsvOptions
 from ..jobs.caveats import caveats
@@ -225,7 +226,7 @@ EXPOSURE_LIMIT_KEYS = ("a8_m_s2", "eu_zone", "total_value_m_s2", "total_vdv_m_s1
 
 #: summary.json ``transmission`` pairs (measured H1) and the keys of each that campaign.csv carries,
 #: as ``transmission_<pair>_<key>``; ``transmission`` itself says "measured" or "not measured".
-TRANSMISSION_PAIRS = ("floor_to_npts_vertical", "floor_to_patient_vertical", "npts_to_patient_vertical")
+TRANSMISSION_PAIRS = tuple(PAIRS)
 TRANSMISSION_KEYS = ("peak_hz", "peak_gain", "coherence_at_peak", "model_peak_hz", "rms_ratio")
 
 

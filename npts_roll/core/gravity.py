@@ -385,10 +385,16 @@ def _suggest(up_sensor: np.ndarray, cfg: ConditioningConfig, forward_sensor: np.
             "mount_yaw_rad": math.radians(deg[2])}
 
 
-def advice_flags(suggestion: dict[str, float], cfg: ConditioningConfig) -> str:
-    """The replay options that apply ``suggestion``, in degrees as the CLI takes them."""
+def advice_degrees(suggestion: dict[str, float]) -> tuple[str, str, str]:
+    """Roll, pitch and yaw of ``suggestion`` in degrees as the advice writes them."""
     r, p, y = (f"{round(math.degrees(suggestion[k]), ADVICE_DECIMALS) + 0.0:g}"
                for k in ("mount_roll_rad", "mount_pitch_rad", "mount_yaw_rad"))
+    return r, p, y
+
+
+def advice_flags(suggestion: dict[str, float], cfg: ConditioningConfig) -> str:
+    """The replay options that apply ``suggestion``, in degrees as the CLI takes them."""
+    r, p, y = advice_degrees(suggestion)
     frame = f"--sensor-frame {cfg.sensor_frame} " if cfg.sensor_frame != "flu" else ""
     return f"{frame}--mount-rpy-deg {r} {p} {y}"
 
@@ -461,7 +467,7 @@ def check(
     fk, fsign, _ = _axis_of(sensor_to_flu(cfg) @ u)
     pose = _POSE[(_AXES[fk], fsign)]
     flags = advice_flags(suggestion, cfg)
-    deg = flags.rsplit(" ", 3)[1:]
+    deg = advice_degrees(suggestion)
 
     def yaw_note(yaw: str) -> str:
         if forward_sensor is not None:

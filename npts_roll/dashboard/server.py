@@ -245,10 +245,13 @@ class Dashboard:
         :data:`TRIP_END_MIN_INTERVAL_S`, each logged with who asked and what the node answered."""
         assert self._end_trip is not None
         if not self._end_lock.acquire(blocking=False):
+            self._log(f"trip end asked by {peer} ({credential}): held back, another is being asked for")
             return HTTPStatus.CONFLICT, {"success": False, "message": "a trip end is already being asked for"}
         try:
             wait_s = self._last_end_mono + TRIP_END_MIN_INTERVAL_S - time.monotonic()
             if wait_s > 0:
+                self._log(f"trip end asked by {peer} ({credential}): held back, one was ended "
+                          f"{TRIP_END_MIN_INTERVAL_S - wait_s:.1f} s ago")
                 return HTTPStatus.TOO_MANY_REQUESTS, {
                     "success": False, "message": f"a trip was ended less than {TRIP_END_MIN_INTERVAL_S:g} s ago: "
                                                  f"wait {math.ceil(wait_s):.0f} s"}

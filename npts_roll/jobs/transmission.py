@@ -43,8 +43,9 @@ from numba import njit
 
 from ..analysis.cross_spectra import CrossSpectra, TransferEstimate, push_runs
 from ..analysis.spectra import WelchConfig
+from ..analysis.transmission import MAX_GAP_PERIODS as MAX_GAP_PERIODS
+from ..analysis.transmission import ON_STAMP_FRACTION, rms_ratio_from_energy
 from ..analysis.transmission import PAIRS as PAIRS
-from ..analysis.transmission import rms_ratio_from_energy
 from ..core.conditioning import ACCEPTED, CS_SIZE, ConditioningConfig, condition_start, condition_step, sensor_to_sae
 from ..core.errors import ParameterError
 from ..core.model import transmissibility
@@ -57,9 +58,6 @@ from ..io.spill import Spill
 COHERENCE_RELIABLE = 0.8
 #: Lowest frequency a peak is looked for at [Hz] (below: drift and the conditioning's high-pass).
 PEAK_FMIN_HZ = 0.5
-#: Body samples farther apart than this many sample periods are a gap (one missing sample is one):
-#: the floor stamps between them have no body value. 1.5 allows a jitter of half a period.
-MAX_GAP_PERIODS = 1.5
 #: Unreliable ranges listed in summary.json at most (the rest counted).
 MAX_RANGES = 12
 #: Linear interpolation onto the floor's stamps attenuates a sine of frequency f at fractional
@@ -67,8 +65,6 @@ MAX_RANGES = 12
 #: = sqrt(1 - 2 w (1 - w) (1 - cos 2 pi f T)); the band reported as reliable stops where the
 #: worst measured w attenuates by more than this fraction (w = 0.5: cos(pi f T) >= 0.98).
 INTERP_MAX_ATTENUATION = 0.02
-#: A floor stamp within this fraction of a body period of a body stamp is on it (stamp rounding).
-ON_STAMP_FRACTION = 1e-3
 
 
 def interpolation_band_limit_hz(q_max: float, period_ns: float) -> float:
@@ -297,6 +293,25 @@ def _band_rms_ratio(est: TransferEstimate, in_band: np.ndarray) -> float | None:
     return ratio if math.isfinite(ratio) else None
 
 
+def model_gains(params: RollParams, freq_hz: np.ndarray) -> dict[str, np.ndarray]:
+    """The model's transmissibility of each pair of :data:`PAIRS` at ``freq_hz`` (linearized Eq. 25)."""
+    model = transmissibility(params, freq_hz)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return {"floor_to_npts_vertical": model["npts_vertical"],
+                "floor_to_patient_vertical": model["patient_vertical"],
+                "npts_to_patient_vertical": model["patient_vertical"] / model["npts_vertical"]}
+
+
+def band_top_hz(fs_hz: float, bodies: Mapping[str, tuple[float, float]]) -> float:
+    """Top of a pair's reliable band [Hz]: 0.4 of the slowest IMU's rate (its anti-alias corner),
+    lower where a body's interpolation could bias |H1| (``bodies``: site -> (period ns, q_max))."""
+    top = 0.4 * fs_hz
+    for period_ns, q_max in bodies.values():
+        if period_ns > 0 and math.isfinite(period_ns):
+            top = min(top, 0.4e9 / period_ns, interpolation_band_limit_hz(q_max, period_ns))
+    return top
+
+
 def pair_summary(est: TransferEstimate, model: np.ndarray, band: tuple[float, float]) -> dict[str, Any]:
     """One pair's figures: peak (over the reliable bins), coherence there, the model's peak, unreliable ranges."""
     f = est.freq_hz
@@ -399,12 +414,7 @@ def measured_transmission(
     if not estimates:
         return _not_measured(f"fewer than one segment ({config.nperseg} samples) of floor and body samples "
                              "recorded together")
-    freq = config.freq_hz()
-    model = transmissibility(params, freq)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        model_gain = {"floor_to_npts_vertical": model["npts_vertical"],
-                      "floor_to_patient_vertical": model["patient_vertical"],
-                      "npts_to_patient_vertical": model["patient_vertical"] / model["npts_vertical"]}
+    model_gain = model_gains(params, config.freq_hz())
     out_of_order = {site: r.out_of_order for site, r in readers.items() if r.out_of_order}
     nonfinite = {site: r.nonfinite for site, r in readers.items() if r.nonfinite}
     summary: dict[str, Any] = {

@@ -24,19 +24,13 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Imu, JointState
 
-from ..analysis.live_transmission import LiveTransmission
 from ..analysis.spectra import WelchConfig
-from ..core.conditioning import ACCEPTED
 from ..core.estimator import N_EST_COLS, PARAM_NAMES, Estimator
-from ..core.model import transmissibility
-from ..core.pipeline import COL_W, N_COLS
+from ..core.pipeline import N_COLS
 from ..io import cdr, topics
 from ..jobs.settings import Settings
-from ..jobs.transmission import PEAK_FMIN_HZ, interpolation_band_limit_hz, pair_summary
 from .imu_path import Taken
-
-#: Column of the floor heave (zdd, SAE) in a pipeline row: the transmission's input.
-_COL_HEAVE = COL_W.start
+from .transmission import TransmissionPath
 
 
 class EstimationPath:
@@ -69,11 +63,9 @@ class EstimationPath:
         self._npts_pub = node.create_publisher(AccelStamped, topics.ESTIMATE_NPTS_ACCEL, out_qos)
         self._patient_pub = node.create_publisher(AccelStamped, topics.ESTIMATE_PATIENT_ACCEL, out_qos)
         self._params_pub = node.create_publisher(JointState, topics.ESTIMATE_PARAMETERS, low_qos)
-        self._tx_pub = node.create_publisher(JointState, topics.TRANSMISSION_MEASURED, low_qos)
         self._welch = welch
-        #: The rolling measured transmission, from the first floor row at a known rate.
-        self.transmission: LiveTransmission | None = None
-        self._model_gain: dict[str, np.ndarray] = {}
+        #: The rolling measured transmission (``transmission/measured``).
+        self.transmission = TransmissionPath(node, settings, low_qos)
         self._npts_tpl = cdr.accel_stamped_template(settings.npts_frame_id)
         self._patient_tpl = cdr.accel_stamped_template(settings.patient_frame_id)
         self._names = topics.estimate_parameter_names(PARAM_NAMES)
@@ -112,21 +104,7 @@ class EstimationPath:
         assert settings.estimation is not None
         self.settings = settings
         self.estimator = settings.estimation.make_estimator(settings.params, settings.integrator)
-        self.transmission = None  # begun again at the new model's first floor row
-
-    def _start_transmission(self) -> LiveTransmission | None:
-        config = self._welch()
-        est = self.settings.estimation
-        if config is None or est is None:
-            return None
-        self.transmission = LiveTransmission(config, list(est.topics), window_segments=config.n_segments,
-                                             max_delay_ns=round(est.config.max_delay_s * 1e9))
-        model = transmissibility(self.settings.params, config.freq_hz())
-        with np.errstate(divide="ignore", invalid="ignore"):
-            self._model_gain = {"floor_to_npts_vertical": model["npts_vertical"],
-                                "floor_to_patient_vertical": model["patient_vertical"],
-                                "npts_to_patient_vertical": model["patient_vertical"] / model["npts_vertical"]}
-        return self.transmission
+        self.transmission.restart(settings)
 
     def _measured_answer(self, site: str) -> Callable[[bytes], None]:
         """One raw CDR sample of ``site``'s IMU, the sample lock held by the caller."""
@@ -142,11 +120,8 @@ class EstimationPath:
             self.received[site] += 1
             code = self.estimator.push_measured(site, sample.stamp_ns, sample.linear_acceleration,
                                                 sample.angular_velocity)
-            tx = self.transmission
-            if tx is not None:
-                tx.push_body(site, sample.stamp_ns + offset_ns,
-                             float(self.estimator.last_conditioned()[1]) if code == ACCEPTED else None)
             self._publish(self.estimator.push_floor(no_stamps, no_status, no_rows))
+            self.transmission.body(site, sample.stamp_ns + offset_ns, code, float(self.estimator.last_conditioned()[1]))
 
         return on_measured
 
@@ -167,11 +142,9 @@ class EstimationPath:
 
     def floor(self, stamp_ns: int, code: int, row: np.ndarray) -> None:
         """One answered floor row of the pipeline (in the IMU path, the lock held)."""
-        tx = self.transmission or self._start_transmission()
-        if tx is not None:
-            tx.push_floor(stamp_ns, float(row[_COL_HEAVE]), code != ACCEPTED)
         self._publish(self.estimator.push_floor(np.array([stamp_ns], dtype=np.int64), np.array([code], dtype=np.int8),
                                                 row.reshape(1, N_COLS)))
+        self.transmission.floor(stamp_ns, code, row, self._welch() if self.transmission.live is None else None)
 
     def _publish(self, ready: int) -> None:
         if not ready:
@@ -213,32 +186,10 @@ class EstimationPath:
     def publish_transmission(self) -> None:
         """``transmission/measured``: each pair's figures over the last K segments (NaN: not measured)."""
         with self._locked():
-            tx = self.transmission
-            if tx is None or self._last_stamp_ns < 0:
-                return
-            estimates = tx.estimates()
-            stamp = self._last_stamp_ns
-            periods = {site: tx.body_period_ns(site) for site in tx.sites}
-            q_max = {site: tx.body_q_max(site) for site in tx.sites}
-        values = dict.fromkeys(topics.TRANSMISSION_NAMES, float("nan"))
-        fs = tx.config.fs_hz
-        for name, est in estimates.items():
-            a, b = tx.pairs[name]
-            top = 0.4 * fs
-            for site in (a, b):
-                if site in periods:
-                    top = min(top, 0.4e9 / periods[site] if periods[site] > 0 else top,
-                              interpolation_band_limit_hz(q_max[site], periods[site]))
-            figures = pair_summary(est, self._model_gain[name], (PEAK_FMIN_HZ, top))
-            for key in topics.TRANSMISSION_KEYS:
-                value = top if key == "band_max_hz" else figures.get(key)
-                values[f"{name}.{key}"] = float(value) if isinstance(value, (int, float)) else float("nan")
-        msg = JointState()
-        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
-        msg.header.frame_id = self.settings.npts_frame_id
-        msg.name = list(topics.TRANSMISSION_NAMES)
-        msg.position = list(values.values())
-        self._tx_pub.publish(msg)
+            msg = self.transmission.message(self._last_stamp_ns, self.settings.npts_frame_id) \
+                if self._last_stamp_ns >= 0 else None
+        if msg is not None:
+            self.transmission.publish(msg)
 
     def diagnostic(self, node_name: str) -> DiagnosticStatus:
         """The fit status: WARN when the model no longer explains the measurements, with the numbers."""
@@ -250,6 +201,7 @@ class EstimationPath:
             received = dict(self.received)
             failed_now = self.failed - self._failed_reported
             self._failed_reported = self.failed
+            transmission = self.transmission.diagnostic_values()
         level = DiagnosticStatus.OK
         message = fit.message
         silent = [self.settings.estimation.topics[s] for s, n in received.items() if n == 0]  # type: ignore[union-attr]
@@ -271,6 +223,7 @@ class EstimationPath:
         for site, by in measured.items():
             values[f"{site}_imu.received"] = str(received.get(site, 0))
             values[f"{site}_imu.rejected"] = " ".join(f"{k} {v}" for k, v in by.items() if v and k != "accepted")
+        values.update(transmission)
         values["undecodable"] = str(self.undecodable)
         values["failed"] = f"{failed_now} in this period, {self.failed} in all" + (
             f" (last: {self.last_failure})" if self.failed else "")

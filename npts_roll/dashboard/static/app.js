@@ -245,8 +245,10 @@ function onTrip(t) {
 }
 
 // Ending the trip: the button when the dashboard allows it (--allow-trip-end), else the command.
-let tripEndAnswer = "";
+let tripEndAnswer = "", tripEndOf = null;
 function showTripEnd(t) {
+  if (t.trip_id !== tripEndOf && t.state === "open") tripEndAnswer = "";  // the next patient's trip
+  if (t.state === "open") tripEndOf = t.trip_id;
   const end = (config && config.trip_end) || { service: "trip/end", type: "std_srvs/srv/Trigger", button: false };
   const button = $("t-end");
   button.hidden = !end.button;

@@ -117,3 +117,12 @@ def test_only_known_sites_are_measured() -> None:
         LiveTransmission(CONFIG, ["wheel"], window_segments=4, max_delay_ns=0)
     both = LiveTransmission(CONFIG, ["npts", "patient"], window_segments=4, max_delay_ns=0)
     assert set(both.pairs) == {"floor_to_npts_vertical", "floor_to_patient_vertical", "npts_to_patient_vertical"}
+
+
+def test_the_topic_names_the_pairs_the_analysis_measures() -> None:
+    from npts_roll.analysis.transmission import PAIRS
+    from npts_roll.batch.task import TRANSMISSION_PAIRS
+    from npts_roll.io import topics
+
+    assert topics.TRANSMISSION_PAIRS == tuple(PAIRS) == TRANSMISSION_PAIRS
+    assert len(topics.TRANSMISSION_NAMES) == len(PAIRS) * len(topics.TRANSMISSION_KEYS)

@@ -63,9 +63,8 @@ class EstimationPath:
         self._npts_pub = node.create_publisher(AccelStamped, topics.ESTIMATE_NPTS_ACCEL, out_qos)
         self._patient_pub = node.create_publisher(AccelStamped, topics.ESTIMATE_PATIENT_ACCEL, out_qos)
         self._params_pub = node.create_publisher(JointState, topics.ESTIMATE_PARAMETERS, low_qos)
-        self._welch = welch
         #: The rolling measured transmission (``transmission/measured``).
-        self.transmission = TransmissionPath(node, settings, low_qos)
+        self.transmission = TransmissionPath(node, settings, low_qos, welch)
         self._npts_tpl = cdr.accel_stamped_template(settings.npts_frame_id)
         self._patient_tpl = cdr.accel_stamped_template(settings.patient_frame_id)
         self._names = topics.estimate_parameter_names(PARAM_NAMES)
@@ -144,7 +143,7 @@ class EstimationPath:
         """One answered floor row of the pipeline (in the IMU path, the lock held)."""
         self._publish(self.estimator.push_floor(np.array([stamp_ns], dtype=np.int64), np.array([code], dtype=np.int8),
                                                 row.reshape(1, N_COLS)))
-        self.transmission.floor(stamp_ns, code, row, self._welch() if self.transmission.live is None else None)
+        self.transmission.floor(stamp_ns, code, row)
 
     def _publish(self, ready: int) -> None:
         if not ready:

@@ -13,6 +13,7 @@ model's lifetime, counted and said in the estimation status, and the estimator g
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -37,14 +38,16 @@ _RESTARTS = (GAP_RESET, BACKJUMP_RESET)
 class TransmissionPath:
     """``transmission/measured`` of one node (module docstring)."""
 
-    def __init__(self, node: Node, settings: Settings, low_qos: QoSProfile) -> None:
+    def __init__(self, node: Node, settings: Settings, low_qos: QoSProfile,
+                 welch: Callable[[], WelchConfig | None]) -> None:
+        """``welch``: the rolling PSDs' Welch settings at the floor's rate, None until it is known."""
         self._pub = node.create_publisher(JointState, topics.TRANSMISSION_MEASURED, low_qos)
         self.settings = settings
+        self._welch = welch
         self.live: LiveTransmission | None = None
         self._model_gain: dict[str, np.ndarray] = {}
         #: Why there is no measured transmission (empty while it runs or waits for the rate).
         self.note = self._settings_note(settings)
-        self.failure = ""
 
     @staticmethod
     def _settings_note(settings: Settings) -> str:
@@ -63,27 +66,28 @@ class TransmissionPath:
         self.settings = settings
         self.live = None
         self.note = self._settings_note(settings)
-        self.failure = ""
 
-    def _start(self, config: WelchConfig) -> LiveTransmission:
+    def _start(self) -> LiveTransmission | None:
+        config = self._welch()
         est = self.settings.estimation
         assert est is not None
+        if config is None:
+            return None
         self.live = LiveTransmission(config, list(est.topics), window_segments=config.n_segments,
                                      max_delay_ns=round(est.config.max_delay_s * 1e9))
         self._model_gain = model_gains(self.settings.params, config.freq_hz())
         return self.live
 
     def _failed(self, exc: Exception) -> None:
-        self.failure = f"switched off after {type(exc).__name__}: {exc}"
         self.live = None
-        self.note = "not measured: " + self.failure
+        self.note = f"not measured: switched off after {type(exc).__name__}: {exc}"
 
-    def floor(self, stamp_ns: int, code: int, row: np.ndarray, welch: WelchConfig | None) -> None:
-        """One answered floor row (``welch``: the rolling PSDs' settings, None before the rate)."""
+    def floor(self, stamp_ns: int, code: int, row: np.ndarray) -> None:
+        """One answered floor row; the first at a known rate starts the transmission."""
         if self.note:
             return
         try:
-            live = self.live or (self._start(welch) if welch is not None else None)
+            live = self.live or self._start()
             if live is not None:
                 live.push_floor(stamp_ns, float(row[COL_HEAVE]), code != ACCEPTED)
         except Exception as exc:  # never the estimator's floor row

@@ -44,7 +44,7 @@ PUSH_ROWS: Final = 256
 
 class _Body:
     """One body IMU's recent samples: (stamp, value, run) in stamp order; a run is a stretch of its
-    conditioning without a restart (a new run after a sample it did not answer or out of order)."""
+    conditioning without a restart (a new run after a gap or a stamp that went back)."""
 
     def __init__(self) -> None:
         # Bounded: with the floor stopped, the oldest go (8 s of a 1 kHz body IMU).
@@ -72,10 +72,11 @@ class _Body:
         self.samples.append((t_ns, value, self.run))
         self.last_ns = t_ns
 
-    def max_gap_ns(self) -> float:
-        if math.isnan(self.period_ns):  # before the rate: the spacing seen so far
-            return MAX_GAP_PERIODS * float(np.median(self._diffs)) if self._diffs else 0.0
-        return MAX_GAP_PERIODS * self.period_ns
+    def spacing_ns(self) -> float:
+        """The period, and before it is known the median spacing so far (0 before two stamps)."""
+        if math.isnan(self.period_ns):
+            return float(np.median(self._diffs)) if self._diffs else 0.0
+        return self.period_ns
 
     def at(self, t_ns: int) -> tuple[float, int] | None:
         """The body's value at floor stamp ``t_ns`` and the run it comes from (floor stamps come in
@@ -91,10 +92,11 @@ class _Body:
         if len(s) < 2:
             return None
         t1, v1, run1 = s[1]
-        if run1 != run or t1 - t0 > self.max_gap_ns():
+        spacing = self.spacing_ns()
+        if run1 != run or t1 - t0 > MAX_GAP_PERIODS * spacing:
             return None
         w = (t_ns - t0) / (t1 - t0)
-        if min(w, 1.0 - w) * (t1 - t0) >= ON_STAMP_FRACTION * self.period_ns:  # not a rounded body stamp
+        if min(w, 1.0 - w) * (t1 - t0) >= ON_STAMP_FRACTION * spacing:  # not a rounded body stamp
             self.q_max = max(self.q_max, w * (1.0 - w))
         return v0 + w * (v1 - v0), run
 

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 import multiprocessing as mp
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -302,14 +302,12 @@ def model_gains(params: RollParams, freq_hz: np.ndarray) -> dict[str, np.ndarray
                 "npts_to_patient_vertical": model["patient_vertical"] / model["npts_vertical"]}
 
 
-def band_top_hz(fs_hz: float, bodies: Mapping[str, tuple[float, float]]) -> float:
-    """Top of a pair's reliable band [Hz]: 0.4 of the slowest IMU's rate (its anti-alias corner),
-    lower where a body's interpolation could bias |H1| (``bodies``: site -> (period ns, q_max))."""
-    top = 0.4 * fs_hz
-    for period_ns, q_max in bodies.values():
-        if period_ns > 0 and math.isfinite(period_ns):
-            top = min(top, 0.4e9 / period_ns, interpolation_band_limit_hz(q_max, period_ns))
-    return top
+def band_top_hz(fs_hz: float, periods_ns: Iterable[float], limits_hz: Iterable[float] = ()) -> float:
+    """Top of the reliable band [Hz]: 0.4 of the slowest IMU's rate (its anti-alias corner; the
+    floor at ``fs_hz`` and every body IMU, by its period, unknown ones left out), and at most each of
+    ``limits_hz`` (:func:`interpolation_band_limit_hz` of a pair's interpolated bodies)."""
+    slowest_hz = min([fs_hz, *(1e9 / p for p in periods_ns if p > 0 and math.isfinite(p))])
+    return min([0.4 * slowest_hz, *limits_hz])
 
 
 def pair_summary(est: TransferEstimate, model: np.ndarray, band: tuple[float, float]) -> dict[str, Any]:
@@ -402,13 +400,12 @@ def measured_transmission(
             (x, ok_x), (y, ok_y) = series[a], series[b]
             push_runs(accs[name], x, y, ok_x & ok_y, restart)
     # The band both IMUs measured: below the slower one's anti-alias corner (0.4 of its rate).
-    fs_body = 1e9 / float(max(periods))
-    band = (PEAK_FMIN_HZ, 0.4 * min(config.fs_hz, fs_body))
+    band = (PEAK_FMIN_HZ, band_top_hz(config.fs_hz, periods))
     # Where a body IMU is interpolated between its samples, the band stops where the interpolation's
     # low-pass could bias |H1| by more than INTERP_MAX_ATTENUATION (the coherence does not show it).
     limit_hz = {site: interpolation_band_limit_hz(r.q_max, r.period_ns) for site, r in readers.items()}
     interpolation = {site: _interpolation_summary(r, limit_hz[site]) for site, r in readers.items()}
-    pair_band = {name: (band[0], min([band[1]] + [limit_hz[s] for s in (a, b) if s in limit_hz]))
+    pair_band = {name: (band[0], band_top_hz(config.fs_hz, periods, [limit_hz[s] for s in (a, b) if s in limit_hz]))
                  for name, (a, b) in pairs.items()}
     estimates = {name: est for name, acc in accs.items() if (est := acc.estimate()) is not None}
     if not estimates:

@@ -27,7 +27,7 @@ from ..core.conditioning import ACCEPTED, BACKJUMP_RESET, GAP_RESET
 from ..core.pipeline import COL_W
 from ..io import topics
 from ..jobs.settings import Settings
-from ..jobs.transmission import PEAK_FMIN_HZ, band_top_hz, model_gains, pair_summary
+from ..jobs.transmission import PEAK_FMIN_HZ, band_top_hz, interpolation_band_limit_hz, model_gains, pair_summary
 
 #: Column of the floor heave (zdd, SAE) in a pipeline row: the transmission's input.
 COL_HEAVE = COL_W.start
@@ -111,10 +111,12 @@ class TransmissionPath:
             return None
         estimates = live.estimates()
         values = dict.fromkeys(topics.TRANSMISSION_NAMES, math.nan)
+        # The offline replay's band: the slowest of all the IMUs, less where a pair's body is interpolated.
+        periods = {s: live.body_period_ns(s) for s in live.sites}
+        limits = {s: interpolation_band_limit_hz(live.body_q_max(s), p) for s, p in periods.items() if p > 0}
         for name, est in estimates.items():
             a, b = live.pairs[name]
-            top = band_top_hz(live.config.fs_hz, {s: (live.body_period_ns(s), live.body_q_max(s))
-                                                   for s in (a, b) if s in live.sites})
+            top = band_top_hz(live.config.fs_hz, periods.values(), [limits[s] for s in (a, b) if s in limits])
             figures: dict[str, Any] = pair_summary(est, self._model_gain[name], (PEAK_FMIN_HZ, top))
             for key in topics.TRANSMISSION_KEYS:
                 value = top if key == "band_max_hz" else figures.get(key)

@@ -29,7 +29,7 @@ from typing import Any
 from ..core.errors import NptsRollError, ParameterError
 from ..dashboard.access import url_host
 from ..dashboard.foxglove_server import CLIENT_TIMEOUT_S, MAX_CLIENTS
-from ..dashboard.server import Dashboard, EndTrip, Link, is_loopback
+from ..dashboard.server import Dashboard, EndTrip, Link, check_trip_end_allowed, is_loopback
 from ..dashboard.views import Thresholds
 
 
@@ -171,9 +171,8 @@ def run_dashboard(args: argparse.Namespace) -> int:
         link, token, hosts = build_link(args)
     except ValueError as exc:  # an --allow-origin that is not an origin
         raise ParameterError(str(exc)) from None
-    if args.allow_trip_end and link.insecure:
-        raise ParameterError("--allow-trip-end with --insecure would let anyone on the network end the patient's "
-                             "trip: serve with TLS and pairing to allow it")
+    if args.allow_trip_end:
+        check_trip_end_allowed(link)  # before the warning and before any DDS participant is made
     if link.insecure:
         _say(f"WARNING: --insecure: serving on {args.host} without TLS and without pairing: anyone who can reach it "
              "reads the patient's data")

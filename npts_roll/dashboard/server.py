@@ -57,6 +57,13 @@ TRIP_END_MIN_INTERVAL_S: Final = 5.0
 EndTrip = Callable[[], tuple[bool, str]]
 
 
+def check_trip_end_allowed(link: Link) -> None:
+    """ParameterError when the page's trip-end button would be open to the whole network."""
+    if link.insecure:
+        raise ParameterError("--allow-trip-end with --insecure would let anyone on the network end the patient's "
+                             "trip: serve with TLS and pairing to allow it")
+
+
 def is_loopback(host: str) -> bool:
     """Whether ``host`` names this machine only (127.0.0.0/8, ::1, localhost)."""
     if host == "localhost":
@@ -130,9 +137,8 @@ class Dashboard:
                                                                   or self.link.ssl_context is None):
             raise ParameterError(f"serving on {host}, off loopback, needs TLS and pairing (a Link with ssl_context "
                                  "and pairing), or insecure=True")
-        if end_trip is not None and self.link.insecure:
-            raise ParameterError("--allow-trip-end with --insecure would let anyone on the network end the patient's "
-                                 "trip: serve with TLS and pairing to allow it")
+        if end_trip is not None:
+            check_trip_end_allowed(self.link)
         self._end_trip = end_trip
         self._end_lock = threading.Lock()
         self._last_end_mono = -math.inf

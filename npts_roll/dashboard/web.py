@@ -171,13 +171,10 @@ class StaticServer:
                     self._act(path, *actions[path])
                     return
                 refusal = gate.check_site(self.headers, self._peer(), "POST /pair")
-                if refusal is None and (urlsplit(self.path).path != "/pair" or not gate.paired):
+                if refusal is None and (path != "/pair" or not gate.paired):
                     self.send_error(HTTPStatus.NOT_FOUND, "not part of the dashboard")
                     return
-                try:
-                    length = int(self.headers.get("Content-Length") or "0")
-                except ValueError:
-                    length = -1
+                length = self._content_length()
                 if refusal is None and not 0 < length <= MAX_PAIR_BODY:
                     refusal = Refusal(HTTPStatus.BAD_REQUEST, "the body of POST /pair is the token")
                 if refusal is not None:
@@ -203,10 +200,7 @@ class StaticServer:
                     verdict = gate.check_credential(self.headers, self.path, self._peer(), what)
                     if isinstance(verdict, Refusal):
                         refusal = verdict
-                try:
-                    length = int(self.headers.get("Content-Length") or "0")
-                except ValueError:
-                    length = -1
+                length = self._content_length()
                 if refusal is None and (self.headers.get(ACTION_HEADER) or "").strip().lower() != name:
                     refusal = gate.refuse(self._peer(), what, Refusal(
                         HTTPStatus.FORBIDDEN, f"{what} must carry the header {ACTION_HEADER}: {name}"))
@@ -227,6 +221,13 @@ class StaticServer:
                 self.send_header("X-Content-Type-Options", "nosniff")
                 self.end_headers()
                 self.wfile.write(content)
+
+            def _content_length(self) -> int:
+                """The request's Content-Length, 0 without one, -1 when it is not a number."""
+                try:
+                    return int(self.headers.get("Content-Length") or "0")
+                except ValueError:
+                    return -1
 
             def _peer(self) -> str:
                 host, port = self.client_address[0], self.client_address[1]

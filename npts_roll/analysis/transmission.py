@@ -49,6 +49,7 @@ PAIRS: dict[str, tuple[str, str]] = {
     "npts_to_patient_vertical": ("npts", "patient"),
 }
 
+
 def rms_ratio(x_in: ArrayLike, y_out: ArrayLike) -> float:
     """``rms(y) / rms(x)`` of two records of the same length (mean kept: pass zero-mean records)."""
     x = as_finite_samples(x_in, "rms_ratio input", consequence="the ratio would be NaN")

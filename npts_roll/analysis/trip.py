@@ -335,8 +335,6 @@ def _health_zone(dose: AxisDose) -> str:
     return "below" if value < lo else "caution" if value <= hi else "above"
 
 
-
-
 def record_exposure_limits(pred: Predictions, fs_hz: float,
                            measured: Callable[[str], bool] | None = None) -> dict[str, Any] | None:
     """A whole record's A(8), EU zone, total value, time above the action value and transmission.

@@ -192,9 +192,9 @@ def read_manifest(path: Path) -> list[Entry]:
 def _manifest_rows(path: Path, reader: csv.DictReader[str], header: list[str]) -> list[Entry]:
     base = path.parent
     lower = {h.lower(): h for h in header}
-    params = {h: _degree_parameter(h, f"manifest {path}") or _known_parameter(h, f"manifest {path}")
-              for h in header if h.lower() not in SPECIAL_COLUMNS}
-    in_degrees = {h for h in params if _degree_parameter(h, f"manifest {path}") is not None}
+    columns = [h for h in header if h.lower() not in SPECIAL_COLUMNS]
+    in_degrees = {h: p for h in columns if (p := _degree_parameter(h, f"manifest {path}")) is not None}
+    params = {h: in_degrees.get(h) or _known_parameter(h, f"manifest {path}") for h in columns}
     targets = [p for p in params.values() if p is not None]
     twice = sorted({p for p in targets if targets.count(p) > 1})
     if twice:

@@ -199,11 +199,35 @@ class Client:
     def _on_diag(self, msg: Any) -> None:
         self.out.diagnostics += [s for s in msg.status if s.name == self.diag_name]
 
-    def wait_connected(self, timeout_s: float = START_TIMEOUT_S) -> None:
-        """Discovery both ways: the node subscribes to our IMU and publishes to us."""
+    def _graph(self) -> dict[str, set[bytes]]:
+        """GIDs the graph lists, per topic: the node's IMU subscription and its three outputs."""
+        g = self.h.node
+        graph = {topics.IMU: {bytes(i.endpoint_gid) for i in g.get_subscriptions_info_by_topic(f"{self.ns}/{topics.IMU}")}}
+        for topic in (topics.NPTS_ACCEL, topics.PATIENT_ACCEL, topics.NPTS_STATE):
+            graph[topic] = {bytes(i.endpoint_gid) for i in g.get_publishers_info_by_topic(f"{self.ns}/{topic}")}
+        return graph
+
+    def endpoints(self) -> frozenset[bytes]:
+        """The node's endpoints the graph lists now (after a SIGKILL they linger until their lease ends)."""
+        return frozenset().union(*self._graph().values())
+
+    def wait_connected(self, timeout_s: float = START_TIMEOUT_S, stale: frozenset[bytes] = frozenset()) -> None:
+        """Discovery both ways: the node subscribes to our IMU and publishes to us.
+
+        ``stale``: endpoints of a node killed in this namespace. Until their DDS lease expires the
+        graph still lists them and the matched counts include them, so a count of one can be the dead
+        node's subscription and samples sent then reach nobody. Wait for a fresh endpoint on every topic
+        and for as many matches as the graph lists endpoints.
+        """
         pubs = [self.subs[i] for i in range(3)]
-        self.h.spin_until(lambda: self.imu_pub.get_subscription_count() >= 1
-                          and all(s.get_publisher_count() >= 1 for s in pubs), timeout_s, f"discovery of {self.ns}")
+
+        def ready() -> bool:
+            graph = self._graph()
+            counts = [self.imu_pub.get_subscription_count()] + [s.get_publisher_count() for s in pubs]
+            listed = [graph[topics.IMU]] + [graph[t] for t in (topics.NPTS_ACCEL, topics.PATIENT_ACCEL, topics.NPTS_STATE)]
+            return all(gids - stale and n >= len(gids) for gids, n in zip(listed, counts, strict=True))
+
+        self.h.spin_until(ready, timeout_s, f"discovery of {self.ns}")
         # Fast DDS matches endpoints a little after the counts change; let the reliable link settle.
         self.h.spin_until(after(0.3), 2.0, "settling")
 

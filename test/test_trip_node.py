@@ -78,9 +78,8 @@ def _samples_in_journal(journal_dir: Path) -> int:
     return int(_journal_trip(journal_dir).exposure["doses"]["patient_vertical"]["samples"])
 
 
-def _wait_journal(journal_dir: Path, n: int, timeout_s: float = 60.0) -> None:
-    # 60 s: on a loaded 2-core CI machine a node restarted after SIGKILLs once took over 30 s to
-    # bring a 2048-sample segment into its journal (cause not found; the module passes in 47 s here).
+def _wait_journal(journal_dir: Path, n: int, timeout_s: float = 60.0, node: NodeProcess | None = None) -> None:
+    # 60 s: generous for a loaded 2-core machine; the module passes in under a minute.
     deadline = time.monotonic() + timeout_s
     last: object = "nothing read"
     while time.monotonic() < deadline:
@@ -91,7 +90,8 @@ def _wait_journal(journal_dir: Path, n: int, timeout_s: float = 60.0) -> None:
         except Exception as exc:  # the journal being written: read it again
             last = repr(exc)
         time.sleep(0.1)
-    raise AssertionError(f"the journal never held {n} samples in {timeout_s:g} s (last read: {last})")
+    output = f"; the node printed:\n{node.output}" if node is not None else ""
+    raise AssertionError(f"the journal never held {n} samples in {timeout_s:g} s (last read: {last}){output}")
 
 
 def _run_reference(harness: Harness, journal_dir: Path, parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> Any:
@@ -117,15 +117,16 @@ def test_a_trip_survives_three_sigkills_with_the_totals_of_an_uninterrupted_run(
     segs = _segments()
     counted: list[int] = []  # samples of each segment the trip counted (a prefix: samples go in order)
     trip_id = None
+    stale: frozenset[bytes] = frozenset()  # endpoints of the killed nodes, listed until their lease ends
     for round_, (st, acc, gyro) in enumerate(segs):
         node = _start(ns, jdir)
         tc = TripClient(harness, ns)
         try:
-            tc.c.wait_connected()
+            tc.c.wait_connected(stale=stale)
             before = _samples_in_journal(jdir) if round_ else 0
             if round_ == 0:  # killed once the journal holds the whole segment
                 tc.c.publish(st, acc, gyro)
-                _wait_journal(jdir, SEGMENT)
+                _wait_journal(jdir, SEGMENT, node=node)
             elif round_ == 1:  # killed mid-segment: half published, the rest sent while it is down
                 tc.c.publish(st[:SEGMENT // 2], acc[:SEGMENT // 2], gyro[:SEGMENT // 2])
                 time.sleep(0.3)
@@ -133,13 +134,14 @@ def test_a_trip_survives_three_sigkills_with_the_totals_of_an_uninterrupted_run(
                 tc.c.publish(st, acc, gyro)
             else:  # the last segment, then the trip is ended on request
                 tc.c.publish(st, acc, gyro)
-                _wait_journal(jdir, before + SEGMENT)
+                _wait_journal(jdir, before + SEGMENT, node=node)
                 response = tc.end()
                 assert response.success, response.message
                 assert "ended" in response.message and "recorded" in response.message
                 harness.spin_until(lambda current=tc.current: bool(current) and current[-1].position[0] == 2.0, 10,
                                    "an ended trip")
             if round_ < 3:
+                stale |= tc.c.endpoints()
                 node.proc.send_signal(signal.SIGKILL)
                 node.proc.wait(timeout=10)
                 assert node.proc.returncode == -signal.SIGKILL

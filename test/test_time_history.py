@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -89,14 +91,19 @@ def test_running_values_are_the_meters_own_its_maxima_the_mtvv_its_last_vdv_the_
     whole, pieces = ExposureMeter(400.0, "Wk"), RunningMeter(400.0, "Wk")
     whole.push(x)
     parts = [pieces.push_running(x[i:i + 1777]) for i in range(0, x.size, 1777)]
-    m = whole.metrics
-    assert m is not None and pieces.metrics == m  # the same state as push
+    m, mp = whole.metrics, pieces.metrics
+    assert m is not None and mp is not None
+    # The same state as push, to rounding: the linear window's cumulative sums restart at each
+    # piece, and np.sum's rounding depends on the CPU's vector width (exact on some machines only).
+    for field in dataclasses.fields(m):
+        a, b = getattr(mp, field.name), getattr(m, field.name)
+        assert a == (pytest.approx(b, rel=1e-12) if isinstance(b, float) else b), field.name
     exp = np.concatenate([p.running_rms_exp_m_s2 for p in parts])
     lin = np.concatenate([p.running_rms_linear_m_s2 for p in parts])
     vdv = np.concatenate([p.vdv_m_s175 for p in parts])
     assert exp.size == lin.size == vdv.size == x.size
-    assert exp.max() == m.mtvv_exp_m_s2 and lin.max() == m.mtvv_linear_m_s2
-    assert vdv[-1] == pytest.approx(m.vdv_m_s175, rel=1e-12) and np.all(np.diff(vdv) >= 0.0)
+    assert exp.max() == mp.mtvv_exp_m_s2 and lin.max() == mp.mtvv_linear_m_s2  # the meter's own maxima
+    assert vdv[-1] == pytest.approx(mp.vdv_m_s175, rel=1e-12) and np.all(np.diff(vdv) >= 0.0)
     # Eq. 2 by hand at one sample: the r.m.s. of the weighted samples over the last second.
     y = np.concatenate([p.weighted_m_s2 for p in parts])
     k = 15_000

@@ -1,5 +1,5 @@
-"""make-bag in chunks: the same messages whatever the chunk size, the bundled bag regenerated bit
-for bit, and long records as cross-faded road tiles that keep ISO 8608 statistics."""
+"""make-bag in chunks: the same messages whatever the chunk size, the bundled bag regenerated to
+rounding, and long records as cross-faded road tiles that keep ISO 8608 statistics."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from numpy.testing import assert_allclose, assert_array_equal
+from numpy.testing import assert_allclose, assert_array_equal, assert_array_less
 from rosbags.highlevel import AnyReader
 from scipy import signal
 
@@ -60,12 +60,39 @@ def test_one_shot_chain_gives_the_chunked_floor_motion() -> None:
     assert rng.standard_normal() == after.standard_normal()
 
 
-def test_bundled_bag_is_regenerated_bit_for_bit_in_chunks(tmp_path: Path) -> None:
+def _readings(bag: Path) -> tuple[list[tuple[str, int, int, int, str]], np.ndarray, np.ndarray]:
+    """Per message: (topic, log time, stamp, frame) exactly; the covariances and orientation as
+    one array; the accelerometer and gyro readings as another."""
+    keys, fixed, read = [], [], []
+    with AnyReader([bag]) as reader:
+        for c, t, raw in reader.messages():
+            m = reader.deserialize(raw, c.msgtype)
+            keys.append((c.topic, t, m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id))
+            q = m.orientation
+            fixed.append(np.concatenate([[q.x, q.y, q.z, q.w], m.orientation_covariance,
+                                         m.angular_velocity_covariance, m.linear_acceleration_covariance]))
+            a, w = m.linear_acceleration, m.angular_velocity
+            read.append([a.x, a.y, a.z, w.x, w.y, w.z])
+    return keys, np.array(fixed), np.array(read)
+
+
+def test_bundled_bag_is_regenerated_in_chunks(tmp_path: Path) -> None:
     # bags/arterial_small was written by the one-shot generator (`make bag`, its metadata's
-    # command); writing it in 1.5 s chunks must give every message again.
+    # command); writing it in 1.5 s chunks must give every message again. Bit for bit only on the
+    # CPU that wrote it: numpy's FFT and sums take other SIMD paths elsewhere (AVX2 against
+    # AVX-512), which moves readings by about 1e-15 of full scale. So stamps, frames, covariances
+    # and the message count are compared exactly and the readings to 1e-12 of each channel's
+    # full scale; chunked against one-shot on one machine is bit for bit above.
     spec = BagSpec(duration_s=60.0, imu_rate_hz=500.0, seed=1, compression="chunk")
     make_bag(tmp_path / "again", spec, RollParams(), command="test", chunk_s=1.5)
-    _same_messages(BUNDLED, tmp_path / "again")
+    keys_a, fixed_a, read_a = _readings(BUNDLED)
+    keys_b, fixed_b, read_b = _readings(tmp_path / "again")
+    assert len(keys_a) == 3 * 30000
+    assert keys_a == keys_b
+    assert_array_equal(fixed_a, fixed_b)
+    full_scale = np.abs(read_a).max(axis=0)
+    assert np.all(full_scale > 0)
+    assert_array_less(np.abs(read_a - read_b).max(axis=0), 1e-12 * full_scale)
 
 
 def test_skip_and_fork_follow_one_stream() -> None:

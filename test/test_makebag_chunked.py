@@ -13,6 +13,7 @@ from rosbags.highlevel import AnyReader
 from scipy import signal
 
 from npts_roll.core.params import RollParams
+from npts_roll.io.cdr import ImuBatch, decode_imu_batch
 from npts_roll.jobs.makebag import BagSpec, make_bag
 from npts_roll.sim import road, roadgen
 from npts_roll.sim.stream import FloorStream, TilePlan, Tiling, fork, skip_normals
@@ -60,20 +61,11 @@ def test_one_shot_chain_gives_the_chunked_floor_motion() -> None:
     assert rng.standard_normal() == after.standard_normal()
 
 
-def _readings(bag: Path) -> tuple[list[tuple[str, int, int, int, str]], np.ndarray, np.ndarray]:
-    """Per message: (topic, log time, stamp, frame) exactly; the covariances and orientation as
-    one array; the accelerometer and gyro readings as another."""
-    keys, fixed, read = [], [], []
+def _readings(bag: Path) -> tuple[list[tuple[str, int]], ImuBatch]:
+    """(topic, log time) of every message, and the messages decoded by the replay's decoder."""
     with AnyReader([bag]) as reader:
-        for c, t, raw in reader.messages():
-            m = reader.deserialize(raw, c.msgtype)
-            keys.append((c.topic, t, m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id))
-            q = m.orientation
-            fixed.append(np.concatenate([[q.x, q.y, q.z, q.w], m.orientation_covariance,
-                                         m.angular_velocity_covariance, m.linear_acceleration_covariance]))
-            a, w = m.linear_acceleration, m.angular_velocity
-            read.append([a.x, a.y, a.z, w.x, w.y, w.z])
-    return keys, np.array(fixed), np.array(read)
+        messages = [(c.topic, t, raw) for c, t, raw in reader.messages()]
+    return [(topic, t) for topic, t, _ in messages], decode_imu_batch([raw for _, _, raw in messages])
 
 
 def test_bundled_bag_is_regenerated_in_chunks(tmp_path: Path) -> None:
@@ -85,11 +77,15 @@ def test_bundled_bag_is_regenerated_in_chunks(tmp_path: Path) -> None:
     # full scale; chunked against one-shot on one machine is bit for bit above.
     spec = BagSpec(duration_s=60.0, imu_rate_hz=500.0, seed=1, compression="chunk")
     make_bag(tmp_path / "again", spec, RollParams(), command="test", chunk_s=1.5)
-    keys_a, fixed_a, read_a = _readings(BUNDLED)
-    keys_b, fixed_b, read_b = _readings(tmp_path / "again")
+    keys_a, a = _readings(BUNDLED)
+    keys_b, b = _readings(tmp_path / "again")
     assert len(keys_a) == 3 * 30000
     assert keys_a == keys_b
-    assert_array_equal(fixed_a, fixed_b)
+    assert a.frame_ids() == b.frame_ids()
+    for exact in ("stamp_ns", "orientation", "orientation_cov", "angular_velocity_cov", "linear_acceleration_cov"):
+        assert_array_equal(getattr(a, exact), getattr(b, exact), err_msg=exact)
+    read_a = np.hstack([a.linear_acceleration, a.angular_velocity])
+    read_b = np.hstack([b.linear_acceleration, b.angular_velocity])
     full_scale = np.abs(read_a).max(axis=0)
     assert np.all(full_scale > 0)
     assert_array_less(np.abs(read_a - read_b).max(axis=0), 1e-12 * full_scale)

@@ -212,7 +212,8 @@ class Client:
         return frozenset().union(*self._graph().values())
 
     def wait_connected(self, timeout_s: float = START_TIMEOUT_S, stale: frozenset[bytes] = frozenset()) -> None:
-        """Discovery both ways: the node subscribes to our IMU and publishes to us.
+        """Discovery both ways, as we see it and as the node's diagnostics say it sees us: the node
+        subscribes to our IMU and publishes to us.
 
         ``stale``: endpoints of a node killed in this namespace. Until their DDS lease expires the
         graph still lists them and the matched counts include them, so a count of one can be the dead
@@ -227,8 +228,25 @@ class Client:
             listed = [graph[topics.IMU]] + [graph[t] for t in (topics.NPTS_ACCEL, topics.PATIENT_ACCEL, topics.NPTS_STATE)]
             return all(gids - stale and n >= len(gids) for gids, n in zip(listed, counts, strict=True))
 
+        start = time.monotonic()
+        seen = len(self.out.diagnostics)
         self.h.spin_until(ready, timeout_s, f"discovery of {self.ns}")
-        # Fast DDS matches endpoints a little after the counts change; let the reliable link settle.
+        # Discovery is two one-way matches: our counts say we see the node, not that the node sees
+        # us, and until its publishers match our readers it does not publish (and the answers are
+        # lost). Its diagnostics say what it has matched; wait for a period that says all four.
+        keys = [topics.DIAG_IMU_PUBLISHERS] + [topics.DIAG_SUBSCRIBERS_PREFIX + t
+                                               for t in (topics.NPTS_ACCEL, topics.PATIENT_ACCEL, topics.NPTS_STATE)]
+
+        def node_sees_us() -> bool:
+            for status in self.out.diagnostics[seen:]:
+                values = {kv.key: kv.value for kv in status.values}
+                if all(int(values.get(k, "0")) >= 1 for k in keys):
+                    return True
+            return False
+
+        self.h.spin_until(node_sees_us, max(timeout_s - (time.monotonic() - start), 5.0),
+                          f"the node's diagnostics to list {self.ns}'s endpoints")
+        # The node looks at its publishers' matched events every imu_path.EVENTS_PERIOD_NS; let it.
         self.h.spin_until(after(0.3), 2.0, "settling")
 
     def publish(self, stamps: np.ndarray, acc: np.ndarray, gyro: np.ndarray, frame_id: str = "floor_imu") -> None:

@@ -265,6 +265,19 @@ def test_invalid_parameters_are_refused_with_the_validators_reason(harness: Harn
     assert (hp.floating_point_range[0].from_value, hp.floating_point_range[0].to_value) == (0.001, 1.0)
 
 
+def test_diagnostics_say_which_subscribers_and_imu_writers_the_node_has_matched(harness: Harness,
+                                                                                client: Client) -> None:
+    # The client fixture waited for these; each topic has exactly one reader here, the client's.
+    out_keys = [topics.DIAG_SUBSCRIBERS_PREFIX + t for t in (topics.NPTS_ACCEL, topics.PATIENT_ACCEL, topics.NPTS_STATE)]
+    d = client.latest_diag()
+    assert [d[k] for k in [*out_keys, topics.DIAG_IMU_PUBLISHERS]] == ["1", "1", "1", "1"], d
+    # A reader that goes is no longer counted: npts/state then has nobody, the others keep theirs.
+    harness.node.destroy_subscription(client.subs.pop(2))
+    client.out.diagnostics.clear()
+    harness.spin_until(lambda: client.latest_diag().get(out_keys[2]) == "0", 10.0, "npts/state's reader gone")
+    assert [client.latest_diag()[k] for k in out_keys[:2]] == ["1", "1"]
+
+
 def test_valid_changes_apply_between_samples_from_equilibrium(harness: Harness, client: Client) -> None:
     from rclpy.parameter import Parameter
 

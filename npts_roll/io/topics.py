@@ -324,6 +324,11 @@ DIAG_KEEPS_UP: Final = "keeps_up"
 DIAG_REJECTED_PREFIX: Final = "rejected."
 DIAG_DROPPED_PREFIX: Final = "dropped."
 DIAG_RESETS_PREFIX: Final = "resets."
+#: ``subscribers.<topic>``: readers the node's publisher of a per-sample topic has matched (0: the
+#: topic is neither encoded nor published); ``publishers.floor/imu``: writers its IMU subscription
+#: has matched. The node's own view of discovery, which a subscriber's counts cannot show.
+DIAG_SUBSCRIBERS_PREFIX: Final = "subscribers."
+DIAG_IMU_PUBLISHERS: Final = f"publishers.{IMU}"
 
 # --- estimation (``estimation.measure``; docs/topics.md, "Estimation") ---------------------------
 

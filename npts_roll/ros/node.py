@@ -519,6 +519,11 @@ class RollNode(Node):
         status = DiagnosticStatus(level=_LEVELS[report.level], name=self._diag_name, message=report.message,
                                   hardware_id=self.diag.hardware_id)
         status.values = [KeyValue(key=k, value=v) for k, v in report.values.items()]
+        # Discovery as the node sees it: a subscriber matched here is one the answers reach.
+        status.values += [KeyValue(key=topics.DIAG_SUBSCRIBERS_PREFIX + topic, value=str(pub.get_subscription_count()))
+                          for topic, pub in ((topics.NPTS_ACCEL, self._npts_pub), (topics.PATIENT_ACCEL, self._patient_pub),
+                                             (topics.NPTS_STATE, self._state_pub))]
+        status.values.append(KeyValue(key=topics.DIAG_IMU_PUBLISHERS, value=str(self._imu_sub.get_publisher_count())))
         return status
 
     def final_report(self) -> str:

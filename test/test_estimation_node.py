@@ -114,7 +114,7 @@ def test_node_estimates_equal_the_offline_estimator(harness: Harness) -> None:
     finally:
         code = proc.stop(signal.SIGINT)
         client.close()
-    assert code == 130, proc.output  # SIGINT: 130, as the README says
+    assert code == 130, proc.output  # SIGINT: 130, as docs/cli.md says
 
     t, offline = offline_estimates(rt)
     stamps = sorted(client.npts)

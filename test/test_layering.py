@@ -1,4 +1,4 @@
-"""The layers are folders, and imports point down only (README, "Layout").
+"""The layers are folders, and imports point down only (docs/layout.md).
 
 ``core`` < ``analysis``, ``sim`` < ``io`` < ``jobs`` < ``ros`` < ``cli``: a module may import its
 own layer and the layers below it, never one above. Only ``ros/`` imports rclpy or ROS messages.

@@ -414,7 +414,7 @@ def test_params_file_through_the_cli_then_sigterm_exits_cleanly(harness: Harness
         assert "no input on floor/imu yet" in seen[-1].message and seen[-1].level == b"\x01"
     finally:
         code = node.stop(signal.SIGTERM)
-    assert code == 143, node.output  # 128 + SIGTERM, as the README's exit-status table says
+    assert code == 143, node.output  # 128 + SIGTERM, as docs/cli.md's exit-status table says
     assert "npts_roll roll_node stopped: received 0" in node.output
     assert "Traceback" not in node.output
 
@@ -647,7 +647,7 @@ def test_sigint_exits_cleanly_with_a_final_report(roll_node: NodeProcess, client
     # 3 NaN ones rejected and the other 297 answered.
     client.h.spin_until(lambda: client.latest_diag().get(topics.DIAG_RECEIVED) == "302", 20.0, "every message taken")
     code = roll_node.stop(signal.SIGINT)
-    assert code == 130, roll_node.output  # 128 + SIGINT, as the README says (it exited 0 before)
+    assert code == 130, roll_node.output  # 128 + SIGINT, as docs/cli.md says (it exited 0 before)
     assert "npts_roll roll_node stopped: received 302, answered 297, rejected nonfinite 3, undecodable 2," \
         in roll_node.output, roll_node.output
     assert "Traceback" not in roll_node.output

@@ -383,5 +383,5 @@ def test_a_live_replay_nobody_listened_to_says_so_and_fails_under_strict(tmp_pat
     assert f"nobody listened on {topic}" in line and "acknowledged all" not in line, line
     assert f"warning: nobody listened on {topic}" in play.stderr
     strict = _play(str(bag), "--rate", "4", "--ack-timeout", "1", "--strict", wait_s=0.5)
-    assert strict.returncode == 3, strict.stderr  # STRICT_EXIT, the README's exit-status table
+    assert strict.returncode == 3, strict.stderr  # STRICT_EXIT, docs/cli.md's exit-status table
     assert f"nobody listened on {topic}" in strict.stdout

@@ -139,5 +139,5 @@ def test_roll_node_from_the_install_space_comes_up_publishes_and_shuts_down(colc
             proc.kill()
             code = None
         reader.join(timeout=5)
-    assert code == 130, "".join(lines)  # 128 + SIGINT, as the README says
+    assert code == 130, "".join(lines)  # 128 + SIGINT, as docs/cli.md says
     assert any("npts_roll roll_node ready" in line for line in lines), "".join(lines)

@@ -146,7 +146,7 @@ def test_a_trip_survives_three_sigkills_with_the_totals_of_an_uninterrupted_run(
                 node.proc.wait(timeout=10)
                 assert node.proc.returncode == -signal.SIGKILL
             else:
-                assert node.stop(signal.SIGINT) == 130  # SIGINT: 130, as the README says
+                assert node.stop(signal.SIGINT) == 130  # SIGINT: 130, as docs/cli.md says
         finally:
             tc.close()
             if node.proc.poll() is None:
@@ -261,4 +261,4 @@ def test_a_journal_that_cannot_be_written_leaves_the_samples_answered_and_says_w
         finally:
             tc.close()
             code = node.stop(signal.SIGINT)
-        assert code == 130, node.output  # SIGINT: 130, as the README says
+        assert code == 130, node.output  # SIGINT: 130, as docs/cli.md says

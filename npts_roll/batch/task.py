@@ -133,7 +133,7 @@ def run_recording(rec: Recording, job: Job, out_dir: str) -> dict[str, Any]:
                     shocks=job.shocks, timeseries_csv=job.timeseries_csv, csv_rate_hz=job.csv_rate_hz,
                     # A worker draws its reports itself: matplotlib is imported and warmed once per
                     # worker, not once per recording in a drawing process that took the other
-                    # worker's core (docs: README, Campaigns).
+                    # worker's core (docs/campaigns.md).
                     report_in_process=True)
         # The row is read from what the replay wrote, so it holds summary.json's numbers exactly.
         summary = json.loads((target / "summary.json").read_text())

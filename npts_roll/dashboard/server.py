@@ -239,7 +239,7 @@ class Dashboard:
                            "vdv_m_s175": self.state.thresholds.vdv_m_s175},
             "psd_keys": list(topics.PSD_TOPICS),
             # How the operator ends the trip: the page's button when the dashboard was started with
-            # --allow-trip-end, else the command on the vehicle's computer (README, "Ending a trip").
+            # --allow-trip-end, else the command on the vehicle's computer (docs/dashboard.md, "Ending a trip").
             "trip_end": {"service": topics.join_namespace(self.namespace, topics.TRIP_END),
                          "type": topics.TRIP_END_TYPE, "button": self._end_trip is not None,
                          "path": TRIP_END_PATH, "header": {ACTION_HEADER: TRIP_END_ACTION},

@@ -30,7 +30,7 @@ from ..analysis.iso2631 import HGCZ_MAX_DURATION_S, HGCZ_MIN_DURATION_S, ISO_BAN
 KINDS: Final = ("mounting", "gravity", "short_record", "caution_zone", "low_rate", "missing_channels", "clipping",
                 "gaps")
 #: Exit status of ``replay --offline --strict`` and ``batch --strict`` when any caveat holds: the
-#: outputs are written, but their numbers are qualified (README, exit status table).
+#: outputs are written, but their numbers are qualified (docs/cli.md, exit status table).
 STRICT_EXIT: Final = 3
 
 

@@ -658,7 +658,7 @@ def main(args: list[str] | None = None) -> int:
             node.destroy_node()
         rclpy.try_shutdown()
     if code == 0 and signals:
-        code = 128 + signals[0]  # the shell's convention, as the README's exit-status table says
+        code = 128 + signals[0]  # the shell's convention, as docs/cli.md's exit-status table says
     return code
 
 

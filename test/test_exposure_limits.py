@@ -116,7 +116,7 @@ def test_trip_sine_of_known_amplitude() -> None:
     # The NPTS carries twice the patient's motion: base-to-patient ratio 1/2.
     assert s["transmission"]["npts_to_patient_vertical_rms_ratio"] == pytest.approx(0.5, rel=1e-6)
     assert s["patient"]["total_value_m_s2"] == pytest.approx(pv["a_w_rms_m_s2"])  # lateral is zero
-    assert s["patient"]["eu_zone"] == "below_action"  # A(8) of one minute is small
+    assert s["patient"]["eu_zone"] == "too_short"  # one minute: under ISO 2631-1's 227 s, no zone at all
 
 
 @pytest.mark.parametrize(("duration_s", "zone", "provisional", "said"), [

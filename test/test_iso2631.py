@@ -348,7 +348,8 @@ def test_a_short_record_is_too_short_for_a_verdict_and_its_values_are_provisiona
     meter.push(_sine(8.0 * math.sqrt(2), 1.8))  # a_w 8 m/s^2: above even the 10 min zone (6.2 m/s^2)
     m = meter.metrics
     assert m is not None and m.provisional and m.health_zone == "too_short"
-    assert m.health_zone_rms == "above"  # the comparison is kept, marked provisional
+    # No field carries a verdict the record cannot support (a reader of _rms alone saw "above").
+    assert m.health_zone_rms == m.health_zone_vdv == "too_short"
     # The exposure is the record's 1.8 s: outside Fig. B.1, the clamp is said, not silent.
     assert m.hgcz_clamped and (m.hgcz_lower_m_s2, m.hgcz_upper_m_s2) == pytest.approx(hgcz_bounds_m_s2(600.0))
     meter.push(_sine(8.0 * math.sqrt(2), 600.0))  # now long enough, and inside Fig. B.1

@@ -29,7 +29,7 @@ def test_offline_summary_has_the_exposure_limits(tmp_path: Path) -> None:
                                            * math.sqrt(v["duration_s"] / 28800.0), rel=1e-9)
     assert lim["total_value_m_s2"] == pytest.approx(math.hypot(v["a_w_rms_m_s2"], lat["a_w_rms_m_s2"]), rel=1e-9)
     assert lim["total_vdv_m_s175"] == pytest.approx((v["vdv_m_s175"] ** 4 + lat["vdv_m_s175"] ** 4) ** 0.25, rel=1e-9)
-    assert lim["eu_zone"] in ("below_action", "above_action", "above_limit")
+    assert lim["eu_zone"] == "too_short"  # 60 s: under ISO 2631-1's 227 s, no zone, the Directive's included
     assert "recumbent" in lim["k_factors"]
     # campaign.csv carries the same figures under patient_* (batch/task.py summary_columns).
     from npts_roll.batch.task import EXPOSURE_LIMIT_KEYS, summary_columns

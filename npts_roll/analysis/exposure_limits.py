@@ -53,7 +53,7 @@ RECUMBENT_K: Final[tuple[float, float, float]] = (1.0, 1.0, 1.0)
 RECUMBENT_K_NOTE: Final[str] = ("k = 1 on every axis: ISO 2631-1:1997 Clause 8.2.3 (comfort, recumbent under the "
                                 "pelvis); Clause 7 (health) gives no factors for recumbent persons")
 
-EuZone = Literal["below_action", "above_action", "above_limit"]
+EuZone = Literal["below_action", "above_action", "above_limit", "too_short"]
 
 
 def _finite_nonneg(value: float, name: str) -> float:

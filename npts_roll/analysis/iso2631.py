@@ -465,7 +465,8 @@ class ExposureMetrics:
     #: Whether that is the whole ISO 2631-1 band 0.5-80 Hz (always False unweighted below 160 Hz).
     full_band: bool
     #: The record is shorter than :data:`MIN_DURATION_S` (ISO 2631-1 clause 5.5): every value is a
-    #: running one, and ``health_zone`` is "too_short" (the ``_rms``/``_vdv`` comparisons stay).
+    #: running one, and ``health_zone``, ``health_zone_rms`` and ``health_zone_vdv`` are all
+    #: "too_short": no field carries a verdict the record cannot support.
     provisional: bool = False
     #: The exposure duration was outside Fig. B.1's 10 min .. 24 h, so the caution-zone bounds are
     #: those of its nearer end, not of Eq. (B.1) at that duration.
@@ -658,6 +659,8 @@ class ExposureMeter:
         basic_ok = crest <= CREST_FACTOR_LIMIT
         provisional = duration_s < MIN_DURATION_S
         zone: HealthZone = "too_short" if provisional else (zone_rms if basic_ok else zone_vdv)
+        if provisional:  # no verdict in any field: a reader of health_zone_rms alone sees none either
+            zone_rms = zone_vdv = "too_short"
         return ExposureMetrics(
             weighting=self.weighting,
             a_w_rms_m_s2=a_w,

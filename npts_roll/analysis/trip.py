@@ -300,7 +300,8 @@ class TripExposure:
                 "vdv_max_axis_m_s175": vdv_max,
                 "time_above_action_s": pv.above_action_s,
                 "time_to_action_s": time_to_a8_s(max(k * self.doses[n].a_w_m_s2 for n, k in PATIENT_AXES.items())),
-                "eu_zone": eu_zone(a8, vdv_max),
+                # Under ISO 2631-1's least duration no zone at all, the Directive's included.
+                "eu_zone": "too_short" if 0 < measured < MIN_DURATION_S else eu_zone(a8, vdv_max),
                 "health_zone": zone,
             },
             "transmission": {

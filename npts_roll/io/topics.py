@@ -300,7 +300,7 @@ TRIP_END: Final = "trip/end"
 TRIP_END_TYPE: Final = "std_srvs/srv/Trigger"
 TRIP_STATES: Final = ("none", "open", "ended")
 TRIP_HEALTH_ZONES: Final = ("none", "below", "caution", "above", "too_short")
-TRIP_EU_ZONES: Final = ("below_action", "above_action", "above_limit")
+TRIP_EU_ZONES: Final = ("below_action", "above_action", "above_limit", "too_short")
 #: Every name of trip/current, in published order (fixed for the node's lifetime).
 TRIP_NAMES: Final = (
     "trip.state", "trip.start_unix_s", "trip.measured_s", "trip.span_s", "trip.wall_s", "trip.gap_s",

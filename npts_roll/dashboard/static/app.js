@@ -210,8 +210,8 @@ function onMetrics(m) {
 }
 
 const EU_ZONE_TEXT = { below_action: "below the action value", above_action: "above the action value",
-                       above_limit: "above the limit value" };
-const EU_ZONE_CLASS = { below_action: "below", above_action: "caution", above_limit: "above" };
+                       above_limit: "above the limit value", too_short: "too short (provisional)" };
+const EU_ZONE_CLASS = { below_action: "below", above_action: "caution", above_limit: "above", too_short: "too_short" };
 
 function onTrip(t) {
   dash.trip = t;

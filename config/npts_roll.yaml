@@ -30,6 +30,11 @@ roll_node:
     model.C_ns_per_m: 1700.0     # damping of each of the two floor attachments C [N s/m]
     model.c_ns_per_m: 60.0       # damping of the mattress c [N s/m]
     model.g_m_s2: 9.81           # gravitational acceleration in the model g [m/s^2]
+    patient.mass_kg: 0.0         # this patient's weight [kg], 0.3..10, in place of model.m_kg; 0: not given
+    band.k_rel: 2.0              # patient band's prior: mattress k from k/2 to 2k (an assumption)
+    band.c_rel: 2.0              # patient band's prior: mattress c from c/2 to 2c (an assumption)
+    band.mass_min_kg: 0.5        # patient band's lightest weight when none is given [kg]
+    band.mass_max_kg: 5.0        # patient band's heaviest weight when none is given [kg]
 
     # --- Integrator ---------------------------------------------------------------------------
     dt_s: 0.001                  # largest integration step [s], 1e-6..0.02

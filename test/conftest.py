@@ -29,7 +29,8 @@ SLOW_MODULES = frozenset({
     "test_caveats", "test_makebag_chunked", "test_estimator", "test_estimation_offline", "test_journal",
     "test_cli_startup", "test_dashboard_tls", "test_diagnostics", "test_namespace", "test_dashboard_web",
     "test_dashboard_stale", "test_dashboard_link", "test_replay", "test_csv", "test_gravity", "test_fit",
-    "test_makebag_yaw", "test_trip_end",
+    "test_makebag_yaw", "test_trip_end", "test_trip_weight_node", "test_patient_weight", "test_short_record",
+    "test_patient_band",
 })
 
 

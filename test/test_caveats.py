@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from npts_roll.cli.main import main
-from npts_roll.jobs.caveats import STRICT_EXIT, caveats
+from npts_roll.jobs.caveats import STRICT_EXIT, Caveat, caveats
 from npts_roll.jobs.report import read_caveats, report_figure
 
 REAL = Path(__file__).resolve().parent / "data" / "real"
@@ -136,7 +136,9 @@ def test_a_short_record_is_too_short_on_the_report_in_the_summary_and_under_stri
     assert "short_record" in kinds and "caution_zone" in kinds
     shown = read_caveats(out / "report.png")  # the PNG's own text chunks, read back
     assert shown is not None and any(line.startswith("short record: 1.8 s is shorter than the 227 s") for line in shown)
-    assert shown == [f"{c['kind'].replace('_', ' ')}: {c['text']}" for c in summary["caveats"]]
+    assert shown == [str(Caveat(c["kind"], c["text"])) for c in summary["caveats"]]
+    # A text that starts with its kind's words is shown once, not "patient weight: patient weight ...".
+    assert "patient weight not given: figures for the 2.55 kg manikin" in shown
     assert "short record: 1.8 s" in err  # and on stderr
     assert "--strict: " in err
 
@@ -145,7 +147,8 @@ def test_a_clean_record_has_no_caveat_and_strict_exits_0(capsys: pytest.CaptureF
     t, acc = tilted(0.0, 0.0, 240.0, fs_hz=200.0)
     record = write_csv(tmp_path / "clean.csv", t, acc, np.zeros_like(acc))
     params = tmp_path / "day.yaml"
-    params.write_text("iso.exposure_duration_s: 28800.0\n")  # the day it stands for: inside Fig. B.1
+    # The day it stands for (inside Fig. B.1), and the patient's weight (the manikin's, given).
+    params.write_text("iso.exposure_duration_s: 28800.0\npatient.mass_kg: 2.55\n")
     out = tmp_path / "o"
     code, err = replay(capsys, str(record), "--offline", "--out", str(out), "--no-predictions", "--strict",
                        "--params", str(params))

@@ -148,7 +148,9 @@ def test_demo_command_line_prints_summary_and_only_the_files_written(tmp_path: P
     assert json.loads(head)["band_limit_hz"] == 80.0
     assert "ISO 2631-1 metrics cover" not in out.stderr
     warned = [line for line in out.stderr.splitlines() if "warning" in line]
-    assert len(warned) == 2 and "short record: 60 s" in warned[0] and "caution zone" in warned[1], out.stderr
+    assert len(warned) == 3 and "short record: 60 s" in warned[0] and "caution zone" in warned[1], out.stderr
+    # No --patient-kg: the numbers are the manikin's, and that is said too.
+    assert warned[2].endswith("warning: patient weight not given: figures for the 2.55 kg manikin"), out.stderr
     named = _named_paths(out.stdout)
     # No report after --no-plot; the bundled bag has body IMUs: their measured transmission.
     assert set(named) == {"summary", "psd", "predictions", "transmission"}

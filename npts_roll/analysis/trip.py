@@ -56,6 +56,7 @@ from .iso2631 import (
 from .rate_gate import RATE_ESTIMATE_SAMPLES as RATE_ESTIMATE_SAMPLES
 from .rate_gate import RateGate
 from .transmission import rms_ratio_from_energy
+from .trip_patient import PatientSegment, covered, weights_caveats
 
 #: Axis -> (Predictions attribute, ISO 2631-1 weighting).
 TRIP_AXES: Final[Mapping[str, tuple[str, str]]] = {
@@ -83,7 +84,7 @@ class _AxisStream:
         self.filter.reset()
         self.tail[:] = 0.0
 
-    def push(self, x: np.ndarray, dose: AxisDose, dt_s: float) -> None:
+    def push(self, x: np.ndarray, dose: AxisDose, dt_s: float, also: AxisDose | None = None) -> None:
         y = self.filter.push(x)
         sq = y * y
         buf = np.concatenate((self.tail, sq))
@@ -91,9 +92,11 @@ class _AxisStream:
         # Window sum ending at each new sample: N squares (zeros before a restart, ISO 2631-1 Eq. 2).
         ms = np.maximum(c[self.n_win:] - c[: sq.size], 0.0) / self.n_win
         self.tail = buf[-self.n_win:].copy()
-        dose.add(sum_sq=float(np.sum(sq)), sum_q4=float(np.sum(sq * sq)), n=int(sq.size), dt_s=dt_s,
-                 peak=float(np.max(np.abs(y))), mtvv=math.sqrt(float(np.max(ms))),
-                 above_action_n=int(np.count_nonzero(ms > EU_ACTION_A8_M_S2 ** 2)))
+        sum_sq, sum_q4, peak = float(np.sum(sq)), float(np.sum(sq * sq)), float(np.max(np.abs(y)))
+        mtvv, above = math.sqrt(float(np.max(ms))), int(np.count_nonzero(ms > EU_ACTION_A8_M_S2 ** 2))
+        for d in (dose, also):  # the trip's dose, and the weight segment's (analysis.trip_patient)
+            if d is not None:
+                d.add(sum_sq=sum_sq, sum_q4=sum_q4, n=int(sq.size), dt_s=dt_s, peak=peak, mtvv=mtvv, above_action_n=above)
 
 
 @dataclass(frozen=True)
@@ -130,6 +133,8 @@ class TripExposure:
         #: Why no exposure is accumulated (a rate below ISO 2631-1's minimum), else "".
         self.note = ""
         self.rates_hz: list[float] = []
+        #: The patient weights in force, oldest first (analysis.trip_patient); empty: not known.
+        self.patients: list[PatientSegment] = []
         self._fs_hz: float | None = None
         self._streams: dict[str, _AxisStream] = {}
         self._gate: RateGate[_Columns] = RateGate(lambda p: p.stamp_ns)
@@ -174,8 +179,28 @@ class TripExposure:
             return
         self._feed(pred)
 
+    def set_patient(self, mass_kg: float, given: bool, *, wall_ns: int | None = None) -> bool:
+        """The patient weight in the model from the next sample on; True when that starts a segment.
+
+        A change is a model restart (the node rebuilds its pipeline): the weighting filters start
+        at rest, as after a gap. A segment with nothing measured yet is taken over, not kept.
+        """
+        if self.patients and self.patients[-1].same_patient(mass_kg, given):
+            return False
+        segment = PatientSegment(mass_kg, given, set_wall_ns=wall_ns)
+        if self.patients and self.patients[-1].measured_s == 0.0:
+            self.patients[-1] = segment
+        else:
+            self.patients.append(segment)
+            for stream in self._streams.values():
+                stream.reset()
+        return True
+
     def _feed(self, pred: _Columns) -> None:
         stamps = pred.stamp_ns
+        segment = self.patients[-1] if self.patients else None
+        if segment is not None and segment.from_stamp_ns is None:
+            segment.from_stamp_ns = int(stamps[0])
         if self.first_stamp_ns is None:
             self.first_stamp_ns = int(stamps[0])
         self.last_stamp_ns = int(stamps[-1])
@@ -192,7 +217,9 @@ class TripExposure:
             if hi <= lo:
                 continue
             for name, (attr, _) in TRIP_AXES.items():
-                self._streams[name].push(np.asarray(pred.series[attr][lo:hi], dtype=np.float64), self.doses[name], dt_s)
+                also = segment.doses.get(name) if segment is not None else None
+                self._streams[name].push(np.asarray(pred.series[attr][lo:hi], dtype=np.float64), self.doses[name], dt_s,
+                                         also)
 
     def add_counts(self, counts: Mapping[str, int]) -> None:
         for key, value in counts.items():
@@ -212,6 +239,7 @@ class TripExposure:
             "restarts": self.restarts,
             "rates_hz": list(self.rates_hz),
             "note": self.note,
+            "patients": [p.to_dict() for p in self.patients],
         }
 
     @classmethod
@@ -231,6 +259,7 @@ class TripExposure:
         trip.restarts = int(state.get("restarts", 0))
         trip.rates_hz = [float(r) for r in state.get("rates_hz", [])] + trip.rates_hz
         trip.note = trip.note or str(state.get("note", ""))
+        trip.patients = [PatientSegment.from_dict(p) for p in state.get("patients", [])]
         return trip
 
     # --- figures -------------------------------------------------------------------------------
@@ -276,6 +305,7 @@ class TripExposure:
         elif measured > HGCZ_MAX_DURATION_S:
             caveats.append(f"{measured / 3600:.1f} h measured: ISO 2631-1 Fig. B.1 ends at 24 h, so the caution "
                            "zone's bounds are those of 24 h")
+        caveats.extend(weights_caveats(self.patients))
         if len(self.rates_hz) > 1:
             caveats.append(f"sample rate changed during the trip: {', '.join(f'{r:.4g}' for r in self.rates_hz)} Hz")
         if self.rates_hz and min(self.rates_hz) < 200.0 * (1 - 1e-3):
@@ -303,7 +333,11 @@ class TripExposure:
                 # Under ISO 2631-1's least duration no zone at all, the Directive's included.
                 "eu_zone": "too_short" if 0 < measured < MIN_DURATION_S else eu_zone(a8, vdv_max),
                 "health_zone": zone,
+                # Which patient: the weights the totals cover, in order (empty: not known).
+                "weights_kg": list(dict.fromkeys(p.mass_kg for p in covered(self.patients))),
+                "weight_given": bool(self.patients) and all(p.given for p in covered(self.patients)),
             },
+            "patient_segments": [p.summary() for p in self.patients],
             "transmission": {
                 "npts_to_patient_vertical_rms_ratio": rms_ratio_from_energy(
                     self.doses["npts_vertical"].energy_m2_s3, pv.energy_m2_s3),

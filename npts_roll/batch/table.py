@@ -15,7 +15,7 @@ from typing import Any
 
 from ..analysis.monitoring import SPECTRA
 from ..core.errors import InputDataError, OutputError
-from .task import EXPOSURE_LIMIT_KEYS, PSD_KEYS, transmission_columns, unit_name
+from .task import BAND_COLUMNS, EXPOSURE_LIMIT_KEYS, PSD_KEYS, transmission_columns, unit_name
 
 #: Columns before the labels, and after them the run's status.
 HEAD = ("name", "path")
@@ -23,11 +23,13 @@ STATUS = ("status", "error")
 RESULTS = (
     "topic", "duration_s", "rate_hz", "messages_read", "answered", "rejected", "decode_rejected", "resets",
     "rejected_reasons", "reset_reasons",
+    "patient_mass_kg", "patient_weight_given",
     "band_limit_hz", "gravity_check", "floor_vertical_rms_m_s2", "patient_vertical_rms_m_s2",
     "patient_vertical_a_w_rms_m_s2", "patient_vertical_vdv_m_s175", "patient_vertical_mtvv_exp_m_s2",
     "patient_vertical_crest_factor", "patient_vertical_health_zone",
     "patient_vertical_hgcz_lower_m_s2", "patient_vertical_hgcz_upper_m_s2",
     "patient_lateral_a_w_rms_m_s2", "patient_lateral_health_zone",
+    *BAND_COLUMNS,
     *(f"patient_{k}" for k in EXPOSURE_LIMIT_KEYS),
     *transmission_columns(None),
     "caveat_kinds", "caveats",

@@ -219,6 +219,23 @@ def psd_peaks(psd: Mapping[str, np.ndarray], peaks_hz: Mapping[str, Any], *, mea
     return out
 
 
+#: summary.json ``patient_band`` (analysis.patient_band) as campaign.csv columns.
+BAND_COLUMNS = ("patient_vertical_a_w_rms_m_s2_low", "patient_vertical_a_w_rms_m_s2_high",
+                "patient_vertical_vdv_m_s175_low", "patient_vertical_vdv_m_s175_high",
+                "patient_vertical_health_zone_band")
+
+
+def band_columns(band: Any) -> dict[str, Any]:
+    """The patient band's ends and zone (empty cells without a band)."""
+    v = (band or {}).get("patient_vertical") or {} if isinstance(band, Mapping) else {}
+    out: dict[str, Any] = {}
+    for key in ("a_w_rms_m_s2", "vdv_m_s175"):
+        ends = v.get(key) or [None, None]
+        out[f"patient_vertical_{key}_low"], out[f"patient_vertical_{key}_high"] = ends
+    out["patient_vertical_health_zone_band"] = v.get("health_zone")
+    return out
+
+
 #: summary.json ``exposure_limits`` keys that campaign.csv carries, as ``patient_<key>``.
 EXPOSURE_LIMIT_KEYS = ("a8_m_s2", "eu_zone", "total_value_m_s2", "total_vdv_m_s175", "time_above_action_s",
                        "time_to_action_s", "npts_to_patient_vertical_rms_ratio", "floor_to_patient_vertical_rms_ratio")
@@ -262,6 +279,9 @@ def summary_columns(summary: Mapping[str, Any], psd_csv: Path) -> dict[str, Any]
         "resets": _total(summary.get("resets")),
         "rejected_reasons": _reasons(summary.get("rejected"), summary.get("decode_rejected")),
         "reset_reasons": _reasons(summary.get("resets")),
+        # Whose numbers these are: the manifest's patient.mass_kg column, or the manikin (a caveat).
+        "patient_mass_kg": (summary.get("patient") or {}).get("mass_kg"),
+        "patient_weight_given": (summary.get("patient") or {}).get("given"),
         "band_limit_hz": summary.get("band_limit_hz"),
         "gravity_check": _gravity(summary.get("gravity_check")),
         "floor_vertical_rms_m_s2": summary.get("floor_vertical_rms_m_s2"),
@@ -276,6 +296,7 @@ def summary_columns(summary: Mapping[str, Any], psd_csv: Path) -> dict[str, Any]
         "patient_lateral_a_w_rms_m_s2": lat.get("a_w_rms_m_s2"),
         "patient_lateral_health_zone": lat.get("health_zone"),
         **{f"patient_{k}": limits.get(k) for k in EXPOSURE_LIMIT_KEYS},
+        **band_columns(summary.get("patient_band")),
     }
     psd = read_psd_csv(psd_csv)  # once, for the predicted and the measured peaks
     cols.update(psd_peaks(psd, summary.get("psd_peak_hz") or {}))

@@ -33,7 +33,8 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
     add_series_arguments(parser, prefix="offline: ")
     parser.add_argument("--strict", action="store_true",
                         help=f"exit {STRICT_EXIT} when the numbers carry any caveat (offline: mounting, gravity, short "
-                        "record, low rate, missing channels, clipping, gaps; live: nobody listened); the outputs "
+                        "record, low rate, missing channels, clipping, gaps, patient weight not given; live: nobody "
+                        "listened); the outputs "
                         "are written all the same")
     add_csv_arguments(parser)
     parser.add_argument("--resample", type=float, metavar="HZ",
@@ -54,7 +55,7 @@ def _given(args: argparse.Namespace, dests: tuple[str, ...]) -> list[str]:
 def run_replay(args: argparse.Namespace) -> int:
     overrides = settings_overrides(args)
     if not args.offline:
-        given = _given(args, ("params", "dt", "sensor_frame", "mount_rpy_deg"))
+        given = _given(args, ("params", "dt", "sensor_frame", "mount_rpy_deg", "patient_kg"))
         if given:
             raise ParameterError(f"{given[0]} applies with --offline; live, the running roll_node takes its "
                                  "settings from its own --params-file")

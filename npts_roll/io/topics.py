@@ -312,6 +312,9 @@ TRIP_NAMES: Final = (
     "lateral.a_w_rms_m_s2", "lateral.vdv_m_s175",
     "transmission.npts_to_patient_vertical_rms_ratio", "transmission.floor_to_patient_vertical_rms_ratio",
     "journal.ok", "journal.writes", "journal.failures",
+    # The patient weight in force (kg), whether it was given (1) or is model.m_kg's (0), and the
+    # number of weight segments of the trip (npts_roll.analysis.trip_patient).
+    "patient.mass_kg", "patient.weight_given", "patient.weight_segments",
 )
 
 # --- diagnostics keys ----------------------------------------------------------------------------

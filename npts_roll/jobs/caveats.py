@@ -16,7 +16,9 @@ Kinds (:data:`KINDS`), in the order they are listed:
 * ``missing_channels``: outputs not measured (no gyro, a single-axis accelerometer);
 * ``clipping``: samples at the saturation limit, rejected;
 * ``gaps``: model restarts (gaps, backward jumps, divergence) and samples not usable
-  (non-finite, duplicate or out-of-order stamps, not decodable).
+  (non-finite, duplicate or out-of-order stamps, not decodable);
+* ``patient_weight``: the patient's weight was not given (``patient.mass_kg``): the numbers are
+  for ``model.m_kg``, Table 1's manikin, and the caveat names that weight.
 """
 
 from __future__ import annotations
@@ -26,9 +28,10 @@ from dataclasses import dataclass
 from typing import Any, Final
 
 from ..analysis.iso2631 import HGCZ_MAX_DURATION_S, HGCZ_MIN_DURATION_S, ISO_BAND_HZ, MIN_DURATION_S
+from ..core import patient
 
 KINDS: Final = ("mounting", "gravity", "short_record", "caution_zone", "low_rate", "missing_channels", "clipping",
-                "gaps")
+                "gaps", "patient_weight")
 #: Exit status of ``replay --offline --strict`` and ``batch --strict`` when any caveat holds: the
 #: outputs are written, but their numbers are qualified (docs/cli.md, exit status table).
 STRICT_EXIT: Final = 3
@@ -42,7 +45,8 @@ class Caveat:
     text: str
 
     def __str__(self) -> str:
-        return f"{self.kind.replace('_', ' ')}: {self.text}"
+        kind = self.kind.replace("_", " ")
+        return self.text if self.text.startswith(kind) else f"{kind}: {self.text}"
 
 
 def caveats(summary: Mapping[str, Any]) -> list[Caveat]:
@@ -66,6 +70,9 @@ def caveats(summary: Mapping[str, Any]) -> list[Caveat]:
     if rejected.get("saturated"):
         out.append(Caveat("clipping", f"{rejected['saturated']} samples at the saturation limit, rejected"))
     out += _gaps(summary.get("resets") or {}, rejected, summary.get("decode_rejected") or {})
+    weight = patient.caveat_text(summary.get("settings"))  # a summary without its settings cannot tell
+    if weight is not None:
+        out.append(Caveat("patient_weight", weight))
     return out
 
 

@@ -56,6 +56,7 @@ from ..analysis.monitoring import EXPOSURES, Exposure
 from ..analysis.spectra import Spectrum, adapt_welch
 from ..analysis.time_history import ShockSettings
 from ..analysis.trip import TripExposure, trip_exposure_limits
+from ..core import patient
 from ..core.conditioning import ConditioningConfig
 from ..core.errors import BagError, NptsRollError, OutputError, ParameterError
 from ..core.integrate import IntegratorConfig
@@ -451,11 +452,11 @@ def _offline_spilled(
                 quiet.enter_context(np.errstate(all="ignore"))
             band_limit = _band_limit(fs_hz, sensor_fs_hz)
             meters = Exposure(fs_hz, exposure_duration_s=settings.exposure_duration_s) if band_limit is not None else None
-            trip = TripExposure(fs_hz) if band_limit is not None else None
+            trip, band = (TripExposure(fs_hz), settings.make_band(fs_hz)) if band_limit is not None else (None, None)
             history = _time_series(out, stats, fs_hz, band_limit is not None, channels, series)
             try:
                 result = analyse(model.pred, stats, config, meters, chunk_samples=chunk_samples, trip=trip,
-                                 on_piece=[history])
+                                 on_piece=[history] if band is None else [history, band])
             finally:
                 history.close()
             shock_events, shock_summary = history.finish()
@@ -484,7 +485,7 @@ def _offline_spilled(
     # Every caveat (jobs/caveats.py) is on stderr, on report.png and in summary.json alike.
     found = caveats({"gravity_check": None if gravity_check is None else gravity_check.as_dict(), "iso2631": exposure,
                      "band_limit_hz": band_limit, "fs_hz": fs_hz, "measured_channels": channels.as_dict(),
-                     **pipe.counters.as_dict(), "decode_rejected": dict(spilled.rejected)})
+                     **pipe.counters.as_dict(), "decode_rejected": dict(spilled.rejected), "settings": settings.values})
     # The others are in summary.json's warnings already; these are said on stderr and kept in caveats.
     said = [str(c) for c in found if c.kind not in ("mounting", "gravity", "low_rate")]
     for text in warnings + said:
@@ -559,7 +560,8 @@ def _offline_spilled(
         "caveats": [{"kind": c.kind, "text": c.text} for c in found],
         "mounting": mounting,
         "files": files,
-        "model": settings.params.to_dict(),
+        "model": settings.params.to_dict(), "patient": patient.info(settings.values),  # whose numbers these are
+        "patient_band": band.summary() if band is not None else None,  # what the unknown mattress leaves
         # Every parameter of the run under the node's names: a params file as it stands.
         "settings": flat_values(settings),
         "gravity_check": None if gravity_check is None else {

@@ -41,7 +41,9 @@ from typing import Any
 import yaml
 
 from ..analysis.monitoring import Monitor
+from ..analysis.patient_band import PatientBand
 from ..analysis.spectra import WelchConfig
+from ..core import patient
 from ..core.conditioning import ConditioningConfig
 from ..core.errors import ParameterError
 from ..core.integrate import TABLEAUX, IntegratorConfig
@@ -146,6 +148,8 @@ def parameter_specs() -> list[ParamSpec]:
     docs = field_docs(RollParams)
     for f in dataclasses.fields(RollParams):
         specs.append(ParamSpec(ROS_PREFIX + f.name, float(f.default), f"Model: {_description(docs, RollParams, f.name)}"))  # type: ignore[arg-type]
+    specs.append(ParamSpec(patient.PARAM, 0.0, patient.DESCRIPTION, float_range=(0.0, patient.MAX_KG)))
+    specs += [ParamSpec(name, value, patient.BAND_DOCS[name]) for name, value in patient.BAND_DEFAULTS.items()]
     defaults = IntegratorConfig()
     specs.append(ParamSpec("dt_s", defaults.dt_s, _NODE_DOCS["dt_s"], float_range=(1e-6, 0.02)))
     specs.append(ParamSpec("integrator_scheme", defaults.scheme, _NODE_DOCS["integrator_scheme"]))
@@ -264,6 +268,10 @@ class Settings:
     values: Mapping[str, Any] = dataclasses.field(default_factory=dict, compare=False, repr=False)
     #: Online estimation (``estimation.*``); None when ``estimation.measure`` is empty.
     estimation: EstimationSettings | None = None
+    #: The patient's weight as given (``patient.mass_kg``) [kg], in ``params.m_kg``; None: not given.
+    patient_mass_kg: float | None = None
+    #: The prior box of the patient band (``band.*``).
+    band: patient.BandPrior = dataclasses.field(default_factory=patient.BandPrior)
 
     @classmethod
     def defaults(cls) -> Settings:
@@ -278,7 +286,8 @@ class Settings:
         """
         full = {**default_values(), **{k: v for k, v in values.items() if k not in ROS_OWN_PARAMETERS}}
         model = {k[len(ROS_PREFIX):]: v for k, v in full.items() if k.startswith(ROS_PREFIX)}
-        params = RollParams.from_mapping(model)
+        mass_kg = patient.check(full[patient.PARAM])
+        params = RollParams.from_mapping(model if mass_kg is None else {**model, "m_kg": mass_kg})
         integrator = IntegratorConfig(dt_s=full["dt_s"], scheme=full["integrator_scheme"])
         cond_names = [f.name for f in dataclasses.fields(ConditioningConfig)]
         conditioning = ConditioningConfig(**{n: full[f"conditioning.{n}"] for n in cond_names})
@@ -314,7 +323,7 @@ class Settings:
                                                               "resume_within_s")})
         return cls(params, integrator, conditioning, welch, imu_rate, psd_rate, exposure or None, max_lag,
                    frames["npts_frame_id"], frames["patient_frame_id"], imu_qos, output_qos, trip, full,
-                   estimation_settings.from_values(full))
+                   estimation_settings.from_values(full), mass_kg, patient.BandPrior.from_values(full))
 
     def replace(self, values: Mapping[str, Any]) -> Settings:
         """A validated copy with some parameters changed (names and types checked)."""
@@ -331,6 +340,8 @@ class Settings:
         values = dict(self.values)
         if params is not None:
             values.update({ROS_PREFIX + k: v for k, v in params.to_dict().items()})
+            if self.patient_mass_kg is not None and params.m_kg != self.patient_mass_kg:
+                values[patient.PARAM] = params.m_kg  # the patient's weight is the model's patient mass
         if integrator is not None:
             values.update({"dt_s": float(integrator.dt_s), "integrator_scheme": integrator.scheme})
         if conditioning is not None:
@@ -343,6 +354,13 @@ class Settings:
 
     def make_monitor(self) -> Monitor:
         return Monitor(fs_hz=self.imu_rate_hz or None, welch=self.welch, exposure_duration_s=self.exposure_duration_s)
+
+    def make_band(self, fs_hz: float) -> PatientBand:
+        """The patient band over ``band.*`` around this model (analysis.patient_band)."""
+        p = self.params
+        return PatientBand(self.band, nominal=(p.k_n_per_m, p.c_ns_per_m, p.m_kg), mass_kg=self.patient_mass_kg,
+                           fs_hz=fs_hz, npts=(p.M_kg, p.K_n_per_m, p.C_ns_per_m), dt_s=self.integrator.dt_s,
+                           exposure_duration_s=self.exposure_duration_s)
 
     def make_pipeline(self) -> Pipeline:
         return Pipeline(self.params, integrator=self.integrator, conditioning=self.conditioning)
@@ -626,6 +644,10 @@ def add_settings_shortcuts(parser: argparse.ArgumentParser, *, prefix: str = "")
     parser.add_argument("--mount-rpy-deg", nargs=3, type=float, default=None, metavar=("R", "P", "Y"),
                         help=f"{prefix}IMU mounting in the vehicle in degrees, v = Rz(Y) Ry(P) Rx(R) v_imu; "
                         "overrides conditioning.mount_{roll,pitch,yaw}_rad")
+    parser.add_argument("--patient-kg", type=float, default=None, metavar="KG",
+                        help=f"{prefix}the patient's weight [kg], {patient.MIN_KG:g}-{patient.MAX_KG:g}, in place of "
+                        f"model.m_kg (sets {patient.PARAM}); without it the numbers are for the "
+                        f"{patient.MANIKIN_KG:g} kg manikin and carry that caveat")
 
 
 def settings_overrides(args: argparse.Namespace) -> dict[str, object]:
@@ -638,6 +660,9 @@ def settings_overrides(args: argparse.Namespace) -> dict[str, object]:
     if getattr(args, "mount_rpy_deg", None) is not None:
         for axis, deg in zip(("roll", "pitch", "yaw"), args.mount_rpy_deg, strict=True):
             out[f"conditioning.mount_{axis}_rad"] = math.radians(deg)
+    if getattr(args, "patient_kg", None) is not None:
+        patient.check(args.patient_kg)  # 0 or a weight in range, said as the option's own error
+        out[patient.PARAM] = float(args.patient_kg)
     check_values(out, source="command line")
     return out
 

@@ -25,8 +25,8 @@ from ..io.journal import TripRecord
 from .report import CAVEATS_KEY, FigureHead
 
 #: Table columns: header, width.
-COLUMNS = (("id", 20), ("start (UTC)", 19), ("measured", 9), ("wall", 9), ("a_w m/s^2", 9), ("VDV m/s^1.75", 12),
-           ("A(8) m/s^2", 10), ("zone", 22), ("caveats", 0))
+COLUMNS = (("id", 20), ("start (UTC)", 19), ("patient kg", 10), ("measured", 9), ("wall", 9), ("a_w m/s^2", 9),
+           ("VDV m/s^1.75", 12), ("A(8) m/s^2", 10), ("zone", 22), ("caveats", 0))
 
 
 #: The table's note for a trip under ISO 2631-1's least duration (analysis.iso2631.MIN_DURATION_S).
@@ -75,6 +75,9 @@ def caveats(record: TripRecord, *, now_ns: int | None = None) -> list[str]:
     rates = s.get("rates_hz", [])
     if rates and min(rates) < 199.8:
         out.append(f"band 0.5-{0.4 * min(rates):.3g} Hz")
+    weight = _weight_note(s.get("patient", {}))
+    if weight:
+        out.append(weight)
     if not record.summary.get("measured_s"):
         out.append("nothing measured")
     elif s.get("provisional"):
@@ -82,12 +85,28 @@ def caveats(record: TripRecord, *, now_ns: int | None = None) -> list[str]:
     return out
 
 
+def patient_kg(patient: dict[str, Any]) -> str:
+    """The weights a trip's totals cover, as the table writes them: ``1.9``, ``1.9/2.1``, ``2.55?``
+    (not given: the model's patient mass), ``-`` (a trip recorded before weights were kept)."""
+    weights = patient.get("weights_kg")
+    if not weights:
+        return "-"
+    return "/".join(f"{w:g}" for w in weights) + ("" if patient.get("weight_given") else "?")
+
+
+def _weight_note(patient: dict[str, Any]) -> str:
+    if not patient.get("weights_kg") or patient.get("weight_given"):
+        return ""
+    return "patient weight not given"
+
+
 def figure_caveats(record: TripRecord) -> list[str]:
     """What the trip's figure shows in its red box: the table's notes and the trip's own caveats,
     without the standing notes every trip has (those are the figure's footer)."""
     own = [c for c in record.summary.get("caveats", []) if c not in STANDING_NOTES]
-    # The table's short "too short" note is said at length among the trip's own.
-    return [c for c in caveats(record) if c != TOO_SHORT_NOTE or not any("clause 5.5" in o for o in own)] + own
+    # The table's short "too short" and weight notes are said at length among the trip's own.
+    return [c for c in caveats(record) if (c != TOO_SHORT_NOTE or not any("clause 5.5" in o for o in own))
+            and (c != "patient weight not given" or not any(o.startswith(c) for o in own))] + own
 
 
 def table(records: list[TripRecord], *, now_ns: int | None = None) -> str:
@@ -97,7 +116,7 @@ def table(records: list[TripRecord], *, now_ns: int | None = None) -> str:
     for r in records:
         p = r.summary.get("patient", {})
         zone = f"{p.get('eu_zone', '-')}/{p.get('health_zone', '-')}"
-        cells = [r.id, _utc(r.started_wall_ns), _duration(r.measured_s), _duration(r.wall_s),
+        cells = [r.id, _utc(r.started_wall_ns), patient_kg(p), _duration(r.measured_s), _duration(r.wall_s),
                  _num(p.get("a_w_rms_m_s2")), _num(p.get("vdv_m_s175")), _num(p.get("a8_m_s2")), zone,
                  "; ".join(caveats(r, now_ns=now_ns)) or "-"]
         lines.append(" ".join(c.ljust(w) if w else c for c, (_, w) in zip(cells, COLUMNS, strict=True)))
@@ -125,6 +144,7 @@ def report_json(record: TripRecord, progress: list[dict[str, float]]) -> dict[st
         "journal_failures": record.journal_failures,
         "measured_s": record.measured_s,
         "wall_s": record.wall_s,
+        "patient_kg": patient_kg(record.summary.get("patient", {})),
         "summary": record.summary,
         "caveats": caveats(record) + list(record.summary.get("caveats", [])),
         "reference_values": {
@@ -162,7 +182,7 @@ def _figure(record: TripRecord, progress: list[dict[str, float]], path: Path) ->
     from matplotlib.figure import Figure
 
     p = record.summary.get("patient", {})
-    title = (f"Trip {record.id} ({record.state}): measured {_duration(record.measured_s)}, "
+    title = (f"Trip {record.id} ({record.state}), patient {patient_kg(p)} kg: measured {_duration(record.measured_s)}, "
              f"A(8) {_num(p.get('a8_m_s2'))} m/s², VDV {_num(p.get('vdv_m_s175'))} m/s¹·⁷⁵, "
              f"{p.get('eu_zone', '-')}, health zone {p.get('health_zone', '-')}")
     shown = figure_caveats(record)

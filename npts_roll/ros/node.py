@@ -100,6 +100,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import Imu, JointState
 
 from ..analysis.spectra import WelchConfig
+from ..core import patient
 from ..core.errors import NptsRollError, ParameterError
 from ..core.params import ROS_PREFIX
 from ..core.pipeline import N_COLS, Counters, Pipeline, Predictions
@@ -131,7 +132,7 @@ def descriptor(spec: ParamSpec) -> ParameterDescriptor:
 
 
 _REBUILD_PREFIXES = (ROS_PREFIX, "conditioning.")
-_REBUILD_NAMES = ("dt_s", "integrator_scheme")
+_REBUILD_NAMES = ("dt_s", "integrator_scheme", patient.PARAM)
 #: Python's thread switch interval in the roll_node process [s] (the default is 5 ms).
 _GIL_SWITCH_S = 0.0005
 #: How often the executor hands the queued rows to the monitor [s].
@@ -266,6 +267,10 @@ class RollNode(Node):
         self.trip = TripKeeper(self, settings=lambda: self.settings, counters=self._trip_counters, qos=low_qos,
                                clock=self._steady)
         self.spectra.listeners.append(self.trip.push)
+        resumed_kg = self.trip.resumed_weight_kg
+        if resumed_kg is not None and s.patient_mass_kg is None:  # a restart keeps the patient's weight
+            self.get_logger().info(f"{patient.PARAM} {resumed_kg:g} kg taken up from the resumed trip")
+            self.set_parameters([Parameter(patient.PARAM, Parameter.Type.DOUBLE, resumed_kg)])
         self.get_logger().info(
             f"npts_roll roll_node ready: {self.resolve_topic_name(topics.IMU)} ({s.imu_qos.reliability}, depth "
             f"{s.imu_qos.depth}) -> {self.resolve_topic_name(topics.NPTS_ACCEL)}, "
@@ -386,8 +391,11 @@ class RollNode(Node):
     def _apply(self, settings: NodeSettings, changed: set[str]) -> None:
         """Apply validated settings between two samples (the caller holds the lock)."""
         old = self.settings
+        rebuild = any(n.startswith(_REBUILD_PREFIXES) or n in _REBUILD_NAMES for n in changed)
+        if rebuild:  # the trip takes the old model's queued rows under the old settings (its patient weight)
+            self.spectra.hand_over()
         self.settings = settings
-        if any(n.startswith(_REBUILD_PREFIXES) or n in _REBUILD_NAMES for n in changed):
+        if rebuild:
             counters: Counters = self.pipeline.counters
             self.pipeline = settings.make_pipeline()
             self.pipeline.counters = counters

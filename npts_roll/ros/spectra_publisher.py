@@ -87,6 +87,18 @@ class SpectraPublisher:
         except NptsRollError as exc:
             self._monitor_failed(exc)
 
+    def hand_over(self) -> None:
+        """The queued rows to the listeners alone, then dropped (the caller holds the lock).
+
+        Before a model change: the trip counts the old model's last rows under the old settings
+        instead of losing them; the monitor restarts and never mixes them with the new model's.
+        """
+        n, self._n_buf = self._n_buf, 0
+        if n and self.listeners:
+            pred = Predictions.from_rows(self._buf_stamp[:n].copy(), self._buf_status[:n].copy(), self._buf_rows[:n].copy())
+            for listener in self.listeners:
+                listener(pred)
+
     def _monitor_failed(self, exc: Exception) -> None:
         self.monitor = None
         self.monitor_error = f"spectra and metrics off: {exc}"

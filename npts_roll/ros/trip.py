@@ -39,6 +39,9 @@ from ..jobs.settings import Settings, TripConfig
 NS_PER_S = 1_000_000_000
 #: Period of trip/current and of the silence check [s].
 PUBLISH_PERIOD_S = 1.0
+#: A trip begun this soon after one ended on request, and measured less than this, is dropped when
+#: a weight arrives [s]: the samples between ``trip/end`` and ``start-trip``'s weight belong to no patient.
+SLIVER_S = 1.0
 
 
 class _Trip:
@@ -56,6 +59,9 @@ class _Trip:
         self.prior_counts = dict(prior_counts or {})
         self.ended_wall_ns: int | None = None
         self.end_reason: str | None = None
+        #: Whether the journal was handed this trip (a trip never written can be dropped).
+        self.synced = False
+        self.started_mono = time.monotonic()
 
 
 class TripKeeper:
@@ -78,6 +84,7 @@ class TripKeeper:
         self._last_sync_mono = time.monotonic()
         self._last_stamp_ns = 0
         self._count_base: dict[str, int] = {}
+        self._ended_on_request_mono = -math.inf
         self.writer: JournalWriter | None = None
         self.resume_note = ""
         #: Blocks the trip's exposure failed on, and the last reason.
@@ -136,6 +143,8 @@ class TripKeeper:
             if self.trip is None:
                 self._start()
             assert self.trip is not None
+            self._follow_patient()
+            assert self.trip is not None
             self.trip.exposure.push(pred)
         except Exception as exc:
             self.failed_blocks += 1
@@ -143,10 +152,33 @@ class TripKeeper:
                 self._log.error(f"trip exposure failed on a block, counted: {exc!r}")
             self.error = f"trip exposure failed: {exc!r}"
 
+    def _follow_patient(self) -> None:
+        """The trip's patient segment follows the weight in the model (the rows pushed are the model's
+        in force: the node hands the old model's rows over before it switches, see :meth:`push`)."""
+        trip = self.trip
+        assert trip is not None
+        settings = self._settings()
+        mass, given = settings.params.m_kg, settings.patient_mass_kg is not None
+        segments = trip.exposure.patients
+        if segments and segments[-1].same_patient(mass, given):
+            return
+        after_end = trip.started_mono - self._ended_on_request_mono
+        if (segments and not trip.synced and trip.exposure.measured_s < SLIVER_S and 0 <= after_end < SLIVER_S
+                and trip.sessions == 1):
+            self._log.info(f"trip {trip.id} dropped ({trip.exposure.measured_s:.2f} s between trip/end and the "
+                           "next patient's weight)")
+            self.trip = None
+            self._start()
+            return
+        if trip.exposure.set_patient(mass, given, wall_ns=time.time_ns()) and len(segments) > 1:
+            self._log.info(f"trip {trip.id}: patient weight {mass:g} kg{'' if given else ' (not given)'} from now on, "
+                           "a new segment (the model restarts)")
+
     def _start(self) -> None:
         now = time.time_ns()
         settings = self._settings()
         self.trip = _Trip(trip_id(now), now, TripExposure(settings.imu_rate_hz or None), _settings_json(settings))
+        self.trip.exposure.set_patient(settings.params.m_kg, settings.patient_mass_kg is not None, wall_ns=now)
         self._count_base = self._counters()
         self._last_sync_mono = time.monotonic()
         self._log.info(f"trip {self.trip.id} started")
@@ -194,6 +226,7 @@ class TripKeeper:
 
     def _on_end(self, request: Any, response: Any) -> Any:
         trip = self.end("ended on request (trip/end)")
+        self._ended_on_request_mono = time.monotonic()
         if trip is None:
             response.success = False
             response.message = "no trip in progress"
@@ -223,6 +256,7 @@ class TripKeeper:
             summary=summary, measured_s=trip.exposure.measured_s, wall_s=(now - trip.started_wall_ns) / NS_PER_S,
             sessions=trip.sessions, journal_failures=trip.failures_before + self.writer.failures)
         p = summary["patient"]
+        trip.synced = True
         self.writer.submit(record, {"measured_s": summary["measured_s"], "a_w_rms_m_s2": p["a_w_rms_m_s2"],
                                     "vdv_m_s175": p["vdv_m_s175"], "a8_m_s2": p["a8_m_s2"]})
 
@@ -276,7 +310,19 @@ class TripKeeper:
         for key, value in s["transmission"].items():
             if isinstance(value, float):
                 out[f"transmission.{key}"] = value
+        if trip.exposure.patients:
+            out["patient.mass_kg"] = trip.exposure.patients[-1].mass_kg
+            out["patient.weight_given"] = 1.0 if trip.exposure.patients[-1].given else 0.0
+        out["patient.weight_segments"] = float(len(s["patient_segments"]))
         return [out[n] for n in topics.TRIP_NAMES]
+
+    @property
+    def resumed_weight_kg(self) -> float | None:
+        """The weight given to the trip resumed from the journal (a restarted node takes it up again)."""
+        trip = self.trip
+        if trip is None or trip.sessions < 2 or not trip.exposure.patients or not trip.exposure.patients[-1].given:
+            return None
+        return trip.exposure.patients[-1].mass_kg
 
     def annotate(self, status: DiagnosticStatus) -> None:
         """The trip's state in the node's DiagnosticStatus; WARN while the journal fails."""

@@ -9,6 +9,14 @@ service to be discovered and for its answer.
 
 Ending a trip deletes nothing: the node closes the trip in its journal (reason ``ended on request
 (trip/end)``) and the next answered sample starts a new one.
+
+:meth:`TripEnder.give_weight` sets the node's ``patient.mass_kg`` through rclpy's own parameter
+service (``rcl_interfaces/srv/SetParameters`` on ``<node>/set_parameters``), what ``npts-roll
+start-trip`` and the dashboard's weight form call. The parameter service rather than a service of
+our own: the node already offers it, a ``std_srvs`` type cannot carry a number and a custom
+``.srv`` would need a rosidl build this pure-Python package does not have; and the value takes the
+one path every other setting takes (``--params-file``, ``ros2 param set``, scripts), through the
+same validator, whose refusal comes back as the answer's reason.
 """
 
 from __future__ import annotations
@@ -20,11 +28,14 @@ from dataclasses import dataclass
 from typing import Any
 
 import rclpy
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import Trigger
 
+from ..core import patient
 from ..core.errors import NptsRollError
 from ..io import topics
 
@@ -56,6 +67,8 @@ class TripEnder:
         try:
             self._node = Node(f"npts_roll_trip_end_{os.getpid()}", context=self._context)
             self._client: Any = self._node.create_client(Trigger, self.service)
+            self.parameter_service = topics.join_namespace(namespace, topics.NODE_NAME) + "/set_parameters"
+            self._params: Any = self._node.create_client(SetParameters, self.parameter_service)
             self._executor = SingleThreadedExecutor(context=self._context)
             self._executor.add_node(self._node)
         except BaseException:
@@ -77,6 +90,24 @@ class TripEnder:
                                          "may not have ended (see trip/current)")
             response = future.result()
             return TripEndAnswer(self.service, bool(response.success), str(response.message))
+
+    def give_weight(self, mass_kg: float, timeout_s: float = 10.0) -> TripEndAnswer:
+        """Set the node's ``patient.mass_kg``; ``success`` False (with the node's reason) when refused."""
+        with self._lock:
+            if not self._params.wait_for_service(timeout_sec=timeout_s):
+                raise TripEndUnavailable(f"no node offers {self.parameter_service} within {timeout_s:g} s: is roll_node "
+                                         "running in that namespace, with the same ROS_DOMAIN_ID?")
+            value = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=float(mass_kg))
+            future = self._params.call_async(SetParameters.Request(parameters=[Parameter(name=patient.PARAM,
+                                                                                         value=value)]))
+            self._executor.spin_until_future_complete(future, timeout_sec=timeout_s)
+            if not future.done():
+                future.cancel()
+                raise TripEndUnavailable(f"{self.parameter_service} did not answer within {timeout_s:g} s; the weight "
+                                         "may or may not be set (see trip/current patient.mass_kg)")
+            result = future.result().results[0]
+            return TripEndAnswer(self.parameter_service, bool(result.successful),
+                                 f"{patient.PARAM} {mass_kg:g} kg" if result.successful else str(result.reason))
 
     def close(self) -> None:
         with self._lock:

@@ -198,3 +198,42 @@ def test_start_trip_ends_the_trip_and_the_next_one_is_this_patients(harness: Har
     assert second.summary["patient_segments"][0]["measured_s"] == pytest.approx(SEGMENT / FS_HZ)
     assert not any("patient weight" in c for c in second.summary["caveats"])
     assert second.summary["patient"]["weights_kg"] == [2.2] and second.summary["patient"]["weight_given"]
+
+
+def test_vibration_patient_carries_the_band_of_the_node_s_own_predictions(harness: Harness) -> None:
+    """The live band (vibration/patient band.*) against the band computed apart from the node's
+    published npts/accel and patient/accel, and the node's own a_w inside it."""
+    from npts_roll.jobs.settings import Settings
+
+    ns = f"/t_weight_{next(_NAMESPACES)}"
+    node = NodeProcess(node_command(ns, *TRIP_ARGS, "patient.mass_kg:=2.55", "psd_rate_hz:=5.0"))
+    client = Client(harness, ns)
+    st, acc, gyro = _segments(1)[0]
+    names = list(topics.metrics_names())
+    try:
+        node.wait_for("npts_roll roll_node ready")
+        client.wait_connected()
+        client.publish(st, acc, gyro)
+        harness.spin_until(lambda: len(client.out.patient) == SEGMENT and len(client.out.npts) == SEGMENT, 30,
+                           "every prediction")
+        # vibration/patient's exposure of every sample (duration), with its band.
+        harness.spin_until(lambda: bool(client.out.metrics) and client.out.metrics[-1].position[
+            names.index("vertical.duration_s")] >= SEGMENT / FS_HZ - 1e-9, 30, "the metrics of every sample")
+        values = dict(zip(names, client.out.metrics[-1].position, strict=True))
+    finally:
+        client.close()
+        node.stop(signal.SIGINT)
+    stamps = sorted(client.out.npts)
+    npts = np.array([client.out.npts[s].accel.linear.z for s in stamps])
+    patient = np.array([client.out.patient[s].accel.linear.z for s in stamps])
+    band = Settings.from_values({"patient.mass_kg": 2.55, "imu_rate_hz": FS_HZ}).make_band(FS_HZ)
+    band.push(np.zeros(npts.size, dtype=np.int8), npts, patient)
+    offline = band.summary()
+    assert offline is not None
+    v = offline["patient_vertical"]
+    expect = [*v["a_w_rms_m_s2"], *v["vdv_m_s175"]]
+    got = [values[n] for n in topics.BAND_METRIC_NAMES[:4]]
+    assert got == pytest.approx(expect, rel=1e-9)
+    assert values["band.a_w_rms_m_s2_low"] < values["vertical.a_w_rms_m_s2"] < values["band.a_w_rms_m_s2_high"]
+    # 8 s: under ISO 2631-1's 227 s, no zone at either end (index of too_short).
+    assert values["band.health_zone_low"] == values["band.health_zone_high"] == 3.0

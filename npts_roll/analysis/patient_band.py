@@ -232,7 +232,8 @@ class PatientBand:
             "prior": self.prior.as_dict(mass_given=self.mass_given),
             "method": "base-excited mass on the predicted NPTS motion, over a 3-level grid of the prior box",
             "points": len(ms),
-            "patient_vertical": {**band, "health_zone": band_zone(zones)},
+            "patient_vertical": {**band, "health_zone": band_zone(zones),
+                                 "health_zones": [z for z in (*ZONE_ORDER, "too_short") if z in zones]},
             "sdof_nominal": {f: float(getattr(ms[-1], f)) for f in BAND_FIGURES},
             "corners": [{"k_n_per_m": p.k, "c_ns_per_m": p.c, "m_kg": p.m,
                          **{f: float(getattr(m, f)) for f in ("a_w_rms_m_s2", "vdv_m_s175")}, "health_zone": m.health_zone}

@@ -272,11 +272,18 @@ def metric_value(value: object, kind: str, codes: tuple[str, ...] | None) -> flo
     return float(value)  # type: ignore[arg-type]
 
 
+#: The patient band of the vertical axis (npts_roll.analysis.patient_band) at the end of
+#: ``vibration/patient``: the ends of a_w and VDV over the prior box, and the lowest and highest
+#: health zone over it (indices into the ``health_zone`` codes; equal when the band straddles none).
+BAND_METRIC_NAMES: Final = ("band.a_w_rms_m_s2_low", "band.a_w_rms_m_s2_high", "band.vdv_m_s175_low",
+                            "band.vdv_m_s175_high", "band.health_zone_low", "band.health_zone_high")
+
+
 def metrics_names(spectrum_keys: Sequence[str] = tuple(PSD_TOPICS)) -> list[str]:
     """Every name of ``vibration/patient``, in published order (fixed for the node's lifetime)."""
     names = [metric_name(axis, field) for axis in METRIC_AXES.values() for field, _, _ in metric_fields()]
     names += [peak_metric_name(key) for key in spectrum_keys]
-    return names
+    return names + list(BAND_METRIC_NAMES)
 
 
 def decode_enum(name: str, value: float) -> str | None:

@@ -22,6 +22,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from ..analysis.iso2631 import FULL_BAND_FS_HZ, ISO_BAND_HZ
 from ..analysis.monitoring import Monitor
+from ..analysis.patient_band import PatientBand
 from ..analysis.spectra import Spectrum
 from ..core.errors import NptsRollError
 from ..core.pipeline import N_COLS, Predictions
@@ -81,6 +82,10 @@ class SpectraPublisher:
     def restart(self, settings: Settings) -> None:
         """A new monitor, and the queued rows (of the old model) dropped; the caller holds the lock."""
         self._n_buf = 0
+        # The patient band (analysis.patient_band) restarts with the model; made once the rate is known.
+        self._settings = settings
+        self.band: PatientBand | None = None
+        self.band_error = ""
         try:
             self.monitor = settings.make_monitor()
             self.monitor_error = ""
@@ -120,6 +125,28 @@ class SpectraPublisher:
             self.monitor.push(pred)
         except NptsRollError as exc:
             self._monitor_failed(exc)
+        self._push_band(pred)
+
+    def _push_band(self, pred: Predictions) -> None:
+        """The band fed the same rows as the monitor, from the first flush that knows the rate."""
+        if self.band is None and not self.band_error and self.monitor is not None and self.monitor.fs_hz:
+            try:
+                self.band = self._settings.make_band(self.monitor.fs_hz)
+            except NptsRollError as exc:
+                self.band_error = f"no patient band: {exc}"
+                self._logger.warning(self.band_error)
+        if self.band is not None:
+            self.band.push(pred.status, pred.npts_vertical_m_s2, pred.patient_vertical_m_s2)
+
+    def _band_values(self) -> list[float]:
+        out = [math.nan] * len(topics.BAND_METRIC_NAMES)
+        summary = self.band.summary() if self.band is not None else None
+        if summary is None:
+            return out
+        v = summary["patient_vertical"]
+        codes = topics.enum_codes()["health_zone"]
+        zones = v["health_zones"]
+        return [*v["a_w_rms_m_s2"], *v["vdv_m_s175"], float(codes.index(zones[0])), float(codes.index(zones[-1]))]
 
     def publish(self, last_stamp_ns: int) -> None:
         """The spectra, then the metrics stamped ``last_stamp_ns`` (the last answered sample)."""
@@ -146,6 +173,7 @@ class SpectraPublisher:
             for field, kind, codes in topics.metric_fields():
                 values.append(math.nan if metrics is None else topics.metric_value(getattr(metrics, field), kind, codes))
         values += [peaks.get(key, math.nan) for key in topics.PSD_TOPICS]
+        values += self._band_values()
         msg = self.metrics_msg
         msg.header.stamp = time_msg(last_stamp_ns)
         msg.position = values

@@ -260,3 +260,21 @@ def test_the_tap_gets_the_latched_trip_of_a_node_started_before_it() -> None:
         rclpy.try_shutdown(context=context)
     assert published, "the tap got no trip/current from a publisher started before it"
     assert published[0]["trip_id"] == TRIP_ID and published[0]["a8_m_s2"] == pytest.approx(0.62)
+
+
+def test_the_metrics_channel_carries_the_patient_band_and_says_a_straddled_zone() -> None:
+    names = topics.metrics_names()
+    values = np.full(len(names), np.nan)
+    for name, value in (("vertical.a_w_rms_m_s2", 3.31), ("band.a_w_rms_m_s2_low", 1.72),
+                        ("band.a_w_rms_m_s2_high", 5.03), ("band.vdv_m_s175_low", 6.3), ("band.vdv_m_s175_high", 18.5),
+                        ("band.health_zone_low", 1.0), ("band.health_zone_high", 2.0)):  # caution .. above
+        values[names.index(name)] = value
+    state = fed()
+    published = state.on_message(f"{NS}/vibration/patient", topics.METRICS_TYPE, joint_state(names, values), T0_NS)
+    [(_, message)] = [p for p in published if p[0] == "dashboard/metrics"]
+    assert message["band"] == {"a_w_rms_m_s2": [1.72, 5.03], "vdv_m_s175": [6.3, 18.5],
+                               "health_zone": "between caution and above"}
+    values[names.index("band.health_zone_low")] = 2.0
+    published = state.on_message(f"{NS}/vibration/patient", topics.METRICS_TYPE, joint_state(names, values), T0_NS + 1)
+    [(_, message)] = [p for p in published if p[0] == "dashboard/metrics"]
+    assert message["band"]["health_zone"] == "above"

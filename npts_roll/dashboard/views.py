@@ -391,6 +391,7 @@ class DashboardState:
         out["total_a_w_m_s2"] = finite_or_none(total)
         out["comfort"] = comfort_reaction(total)
         out["peak_hz"] = {key: finite_or_none(m.get(topics.peak_metric_name(key), math.nan)) for key in topics.PSD_TOPICS}
+        out["band"] = topics.decode_band(m)  # what the unknown mattress leaves (docs/model.md, the patient band)
         units["total_a_w_m_s2"] = "m/s^2"
         out["units"] = units
         out["enumerations"] = {name: list(codes) for name, codes in enums.items()}
@@ -652,7 +653,8 @@ def schema_of(channel: str) -> dict[str, Any]:
     elif channel == METRICS_CHANNEL:
         axis = {"type": "object", "properties": {f: number for f, kind, _ in topics.metric_fields() if kind == "float"}}
         props = {"stamp_s": number, "vertical": axis, "lateral": axis, "total_a_w_m_s2": number,
-                 "comfort": {"type": ["string", "null"]}}
+                 "comfort": {"type": ["string", "null"]}, "band": {"type": "object", "properties": {
+                     "a_w_rms_m_s2": array, "vdv_m_s175": array, "health_zone": {"type": ["string", "null"]}}}}
         title = "npts_roll.dashboard.Metrics"
     elif channel == TRIP_CHANNEL:
         text = {"type": ["string", "null"]}

@@ -279,6 +279,20 @@ BAND_METRIC_NAMES: Final = ("band.a_w_rms_m_s2_low", "band.a_w_rms_m_s2_high", "
                             "band.vdv_m_s175_high", "band.health_zone_low", "band.health_zone_high")
 
 
+def decode_band(values: Mapping[str, float]) -> dict[str, object]:
+    """The band of a ``vibration/patient`` message by name: ``[low, high]`` per figure (None where NaN)
+    and its zone, ``"between caution and above"`` when it straddles (None before there is one)."""
+    def num(name: str) -> float | None:
+        v = values.get(name, math.nan)
+        return float(v) if math.isfinite(v) else None
+
+    lo = decode_enum("vertical.health_zone", values.get("band.health_zone_low", math.nan))
+    hi = decode_enum("vertical.health_zone", values.get("band.health_zone_high", math.nan))
+    return {"a_w_rms_m_s2": [num("band.a_w_rms_m_s2_low"), num("band.a_w_rms_m_s2_high")],
+            "vdv_m_s175": [num("band.vdv_m_s175_low"), num("band.vdv_m_s175_high")],
+            "health_zone": lo if lo is None or hi is None or lo == hi else f"between {lo} and {hi}"}
+
+
 def metrics_names(spectrum_keys: Sequence[str] = tuple(PSD_TOPICS)) -> list[str]:
     """Every name of ``vibration/patient``, in published order (fixed for the node's lifetime)."""
     names = [metric_name(axis, field) for axis in METRIC_AXES.values() for field, _, _ in metric_fields()]

@@ -188,6 +188,7 @@ class RollNode(Node):
     def __init__(self, *, imu_thread: bool | None = None, **kwargs: Any) -> None:
         super().__init__(topics.NODE_NAME, **kwargs)
         self._sample_lock = SampleLock()
+        self._handed: tuple[Predictions | None, NodeSettings | None] = (None, None)
         self._input_stopped = False
         self._specs = {s.name: s for s in parameter_specs()}
         self._values: dict[str, Any] = {name: s.default for name, s in self._specs.items()}
@@ -387,13 +388,16 @@ class RollNode(Node):
         settings = NodeSettings.from_values(candidate)  # validated by the on-set callback: cannot fail
         with self._locked():
             self._apply(settings, changed)
+        (rows, old), self._handed = self._handed, (None, settings)
+        if rows is not None:  # outside the lock: the trip reads the counters under it
+            self.trip.push(rows, settings=old)
 
     def _apply(self, settings: NodeSettings, changed: set[str]) -> None:
         """Apply validated settings between two samples (the caller holds the lock)."""
         old = self.settings
         rebuild = any(n.startswith(_REBUILD_PREFIXES) or n in _REBUILD_NAMES for n in changed)
         if rebuild:  # the trip takes the old model's queued rows under the old settings (its patient weight)
-            self.spectra.hand_over()
+            self._handed = (self.spectra.take(), old)
         self.settings = settings
         if rebuild:
             counters: Counters = self.pipeline.counters

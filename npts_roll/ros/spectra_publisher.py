@@ -92,17 +92,16 @@ class SpectraPublisher:
         except NptsRollError as exc:
             self._monitor_failed(exc)
 
-    def hand_over(self) -> None:
-        """The queued rows to the listeners alone, then dropped (the caller holds the lock).
+    def take(self) -> Predictions | None:
+        """The queued rows, taken out of the queue (the caller holds the lock; None when there are none).
 
-        Before a model change: the trip counts the old model's last rows under the old settings
-        instead of losing them; the monitor restarts and never mixes them with the new model's.
+        Before a model change: the node hands them to the trip under the old settings instead of
+        losing them; the monitor restarts and never mixes them with the new model's.
         """
         n, self._n_buf = self._n_buf, 0
-        if n and self.listeners:
-            pred = Predictions.from_rows(self._buf_stamp[:n].copy(), self._buf_status[:n].copy(), self._buf_rows[:n].copy())
-            for listener in self.listeners:
-                listener(pred)
+        if n == 0:
+            return None
+        return Predictions.from_rows(self._buf_stamp[:n].copy(), self._buf_status[:n].copy(), self._buf_rows[:n].copy())
 
     def _monitor_failed(self, exc: Exception) -> None:
         self.monitor = None

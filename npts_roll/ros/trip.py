@@ -133,17 +133,19 @@ class TripKeeper:
 
     # --- samples -----------------------------------------------------------------------------
 
-    def push(self, pred: Predictions) -> None:
-        """A block of answered predictions (the executor's flush, outside the sample lock)."""
+    def push(self, pred: Predictions, settings: Settings | None = None) -> None:
+        """A block of answered predictions (the executor's flush, outside the sample lock), made
+        under ``settings`` (default: those in force; the node passes the old ones for the rows of a
+        model it has just replaced)."""
         if len(pred) == 0:
             return
         self._last_sample_mono = time.monotonic()
         self._last_stamp_ns = int(pred.stamp_ns[-1])
         try:
             if self.trip is None:
-                self._start()
+                self._start(settings)
             assert self.trip is not None
-            self._follow_patient()
+            self._follow_patient(settings)
             assert self.trip is not None
             self.trip.exposure.push(pred)
         except Exception as exc:
@@ -152,12 +154,12 @@ class TripKeeper:
                 self._log.error(f"trip exposure failed on a block, counted: {exc!r}")
             self.error = f"trip exposure failed: {exc!r}"
 
-    def _follow_patient(self) -> None:
+    def _follow_patient(self, settings: Settings | None = None) -> None:
         """The trip's patient segment follows the weight in the model (the rows pushed are the model's
         in force: the node hands the old model's rows over before it switches, see :meth:`push`)."""
         trip = self.trip
         assert trip is not None
-        settings = self._settings()
+        settings = settings or self._settings()
         mass, given = settings.params.m_kg, settings.patient_mass_kg is not None
         segments = trip.exposure.patients
         if segments and segments[-1].same_patient(mass, given):
@@ -168,15 +170,15 @@ class TripKeeper:
             self._log.info(f"trip {trip.id} dropped ({trip.exposure.measured_s:.2f} s between trip/end and the "
                            "next patient's weight)")
             self.trip = None
-            self._start()
+            self._start(settings)
             return
         if trip.exposure.set_patient(mass, given, wall_ns=time.time_ns()) and len(segments) > 1:
             self._log.info(f"trip {trip.id}: patient weight {mass:g} kg{'' if given else ' (not given)'} from now on, "
                            "a new segment (the model restarts)")
 
-    def _start(self) -> None:
+    def _start(self, settings: Settings | None = None) -> None:
         now = time.time_ns()
-        settings = self._settings()
+        settings = settings or self._settings()
         self.trip = _Trip(trip_id(now), now, TripExposure(settings.imu_rate_hz or None), _settings_json(settings))
         self.trip.exposure.set_patient(settings.params.m_kg, settings.patient_mass_kg is not None, wall_ns=now)
         self._count_base = self._counters()

@@ -184,11 +184,17 @@ function onMetrics(m) {
   $("m-running_rms").textContent = fmt(v.running_rms_exp_m_s2);
   $("m-mtvv").textContent = fmt(v.mtvv_exp_m_s2);
   $("m-vdv").textContent = fmt(v.vdv_m_s175);
+  // The band the unknown mattress leaves (vibration/patient band.*), beside each value.
+  const band = m.band || {};
+  const range = (r) => (r && r[0] !== null && r[1] !== null ? `band ${fmt(r[0])}–${fmt(r[1])}` : "");
+  $("m-a_w-band").textContent = range(band.a_w_rms_m_s2);
+  $("m-vdv-band").textContent = range(band.vdv_m_s175);
   $("m-crest").textContent = fmt(v.crest_factor);
   $("m-duration").textContent = v.duration_s === null || v.duration_s === undefined ? "–" : v.duration_s.toFixed(0);
   const zone = $("m-zone");
   // "too_short": under ISO 2631-1's least duration there is no verdict yet, and the values are provisional.
   zone.textContent = v.health_zone ? v.health_zone.replace("_", " ") + (v.provisional ? " (provisional)" : "") : "–";
+  if (band.health_zone && band.health_zone.startsWith("between")) zone.textContent += ` · band: ${band.health_zone}`;
   zone.className = "zone zone-" + (v.health_zone || "none");
   const exposure_s = v.exposure_duration_s || 0;
   const over = exposure_s < 120 ? `${exposure_s.toFixed(0)} s` : exposure_s < 7200 ? `${(exposure_s / 60).toFixed(1)} min`

@@ -96,6 +96,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "dashboard": ("npts_roll.cli.dashboard", "serve the node's topics to Foxglove and a live web page"),
     "trips": ("npts_roll.cli.trips", "list the trips in a node's journal, or write one trip's report"),
     "end-trip": ("npts_roll.cli.end_trip", "end the running node's trip (its trip/end service)"),
+    "doctor": ("npts_roll.cli.doctor", "remove the Fast DDS shared-memory segments no living process owns"),
 }
 
 

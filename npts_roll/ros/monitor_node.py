@@ -17,6 +17,7 @@ from geometry_msgs.msg import AccelStamped
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.signals import SignalHandlerOptions, install_signal_handlers
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
@@ -24,6 +25,7 @@ from ..io import topics
 from ..io.topics import join_namespace
 from .monitor import MonitorView
 from .node import NS_PER_S
+from .startup import joining
 
 
 class MonitorNode(Node):
@@ -76,10 +78,14 @@ def spin_monitor(
     Returns whether the view saw every topic at least once.
     """
     context = rclpy.Context()
-    rclpy.init(args=["npts-roll monitor", "--ros-args", *ros_args] if ros_args else None, context=context)
+    # rclpy's handlers once the participant is made; while DDS joins a signal ends the process at once.
+    rclpy.init(args=["npts-roll monitor", "--ros-args", *ros_args] if ros_args else None, context=context,
+               signal_handler_options=SignalHandlerOptions.NO)
     node = None
     try:
-        node = MonitorNode(view, namespace, context=context)
+        with joining("npts-roll monitor"):
+            node = MonitorNode(view, namespace, context=context)
+        install_signal_handlers(SignalHandlerOptions.ALL)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         start = time.monotonic()

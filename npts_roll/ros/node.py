@@ -70,11 +70,13 @@ values (``model.r_m`` with ``model.h_m``) together with ``set_parameters_atomica
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import signal
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import Any
 
@@ -97,6 +99,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.signals import SignalHandlerOptions, install_signal_handlers
 from sensor_msgs.msg import Imu, JointState
 
 from ..analysis.spectra import WelchConfig
@@ -109,6 +112,7 @@ from ..jobs.settings import ParamSpec, Settings, check_values, field_docs, load_
 from .estimation import EstimationPath
 from .imu_path import ImuThread, ImuThreadGroup, SampleLock, private_api_problem
 from .spectra_publisher import SpectraPublisher
+from .startup import StartupError, joining
 from .trip import TripKeeper
 
 NS_PER_S = 1_000_000_000
@@ -184,8 +188,11 @@ class RollNode(Node):
     it is written for.
     """
 
-    def __init__(self, *, imu_thread: bool | None = None, **kwargs: Any) -> None:
-        super().__init__(topics.NODE_NAME, **kwargs)
+    def __init__(self, *, imu_thread: bool | None = None, joining: AbstractContextManager[Any] | None = None,
+                 **kwargs: Any) -> None:
+        # ``joining`` wraps the participant's creation (npts_roll.ros.startup.joining, from main()).
+        with joining or contextlib.nullcontext():
+            super().__init__(topics.NODE_NAME, **kwargs)
         self._sample_lock = SampleLock()
         self._input_stopped = False
         self._specs = {s.name: s for s in parameter_specs()}
@@ -266,7 +273,8 @@ class RollNode(Node):
         self.trip = TripKeeper(self, settings=lambda: self.settings, counters=self._trip_counters, qos=low_qos,
                                clock=self._steady)
         self.spectra.listeners.append(self.trip.push)
-        self.get_logger().info(
+        # Logged by main() once the signal handlers are in place: a signal after "ready" is a clean stop.
+        self.ready_line = (
             f"npts_roll roll_node ready: {self.resolve_topic_name(topics.IMU)} ({s.imu_qos.reliability}, depth "
             f"{s.imu_qos.depth}) -> {self.resolve_topic_name(topics.NPTS_ACCEL)}, "
             f"{self.resolve_topic_name(topics.PATIENT_ACCEL)}, {self.resolve_topic_name(topics.NPTS_STATE)} "
@@ -602,7 +610,7 @@ def check_ros_args(argv: Sequence[str]) -> Settings:
 def _record_signals() -> list[int]:
     """Remember SIGINT and SIGTERM as they come, under rclpy's own handlers.
 
-    rclpy's handlers (installed by ``rclpy.init``) shut the context down and then call the handler
+    rclpy's handlers (installed once the node is made) shut the context down and then call the handler
     that was there before them (rclpy ``signal_handler.cpp``): this one, which only records the
     signal, so that :func:`main` can exit 128 + its number as a shell expects (130, 143).
     """
@@ -632,16 +640,23 @@ def main(args: list[str] | None = None) -> int:
     # waits up to 5 ms for the other to reach a switch point, longer than a 1 kHz sample interval.
     sys.setswitchinterval(_GIL_SWITCH_S)
     signals = _record_signals()
-    rclpy.init(args=args)
+    # rclpy's handlers come after the participant is made: until then a signal takes its default
+    # action (npts_roll.ros.startup.joining), as no Python handler runs while DDS joins.
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node: RollNode | None = None
     code = 0
     try:
-        node = RollNode()
+        node = RollNode(joining=joining(topics.NODE_NAME))
+        install_signal_handlers(SignalHandlerOptions.ALL)
+        node.get_logger().info(node.ready_line)
         rclpy.spin(node)
     except KeyboardInterrupt:
         signals.append(int(signal.SIGINT))  # raised where rclpy's handler was not in place yet
     except ExternalShutdownException:
         pass
+    except StartupError as exc:
+        print(f"{topics.NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
+        code = exc.exit_code
     except (NptsRollError, ParameterException) as exc:
         rclpy.logging.get_logger(topics.NODE_NAME).error(f"invalid parameters: {exc}")
         code = 2

@@ -38,6 +38,7 @@ from ..io.bags import BagSource, ImuExtractor, nested_imu_fields, open_bag, pars
 from ..io.cdr import IMU_MSGTYPE, decode_imu_message
 from ..io.csvio import is_csv
 from ..jobs.caveats import STRICT_EXIT
+from .startup import joining
 
 #: The node's outputs that ``--record`` takes: every topic of the contract but its input.
 RECORD_TOPICS = {name: msgtype for name, msgtype in topics.TYPES.items() if name != topics.IMU}
@@ -302,7 +303,8 @@ def run_live(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    node = rclpy.create_node("npts_roll_player")
+    with joining("npts-roll replay"):  # a signal while DDS joins ends the process at once
+        node = rclpy.create_node("npts_roll_player")
     reliability = ReliabilityPolicy.RELIABLE if args.qos_reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
     qos = QoSProfile(depth=1000, reliability=reliability)
     # --remap takes the bag topic (/imu:=/floor/imu) or, for a nested Imu, its message path.

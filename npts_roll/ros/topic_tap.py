@@ -45,6 +45,7 @@ from rclpy.signals import SignalHandlerOptions
 from ..core.errors import ParameterError
 from ..io import topics
 from .imu_path import private_api_problem
+from .startup import joining
 
 #: (fully qualified topic, message type, CDR bytes, receive time [ns since the epoch]).
 OnMessage = Callable[[str, str, bytes, int], None]
@@ -202,7 +203,8 @@ def spin_tap(
     node: TopicTap | None = None
     problem = private_api_problem()
     try:
-        node = TopicTap(tapped, on_message, context=context)
+        with joining("npts-roll dashboard"):  # a signal while DDS joins ends the process at once
+            node = TopicTap(tapped, on_message, context=context)
         on_ready()
         if not problem:
             _spin_wait_set(node, context, keep_going, on_tick, wanted)

@@ -27,6 +27,7 @@ from std_srvs.srv import Trigger
 
 from ..core.errors import NptsRollError
 from ..io import topics
+from .startup import joining
 
 
 class TripEndUnavailable(NptsRollError):
@@ -54,7 +55,8 @@ class TripEnder:
         rclpy.init(args=["npts-roll", "--ros-args", *ros_args] if ros_args else None, context=self._context,
                    signal_handler_options=SignalHandlerOptions.NO)
         try:
-            self._node = Node(f"npts_roll_trip_end_{os.getpid()}", context=self._context)
+            with joining("npts-roll end-trip"):  # a signal while DDS joins ends the process at once
+                self._node = Node(f"npts_roll_trip_end_{os.getpid()}", context=self._context)
             self._client: Any = self._node.create_client(Trigger, self.service)
             self._executor = SingleThreadedExecutor(context=self._context)
             self._executor.add_node(self._node)

@@ -35,6 +35,16 @@ Targets: node p50 at most twice the relay's, p99 under 2 ms, no drops at 1 kHz, 
 
 DDS stays on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) on its own domain
 (ROS_DOMAIN_ID, default 64); every subprocess inherits both.
+
+Transports (``--transports shm udpv4``): the same targets with Fast DDS's default transports
+(shared memory between processes of one host, UDP otherwise) and with UDPv4 alone, alternated
+(``--rounds``) so that both meet the same load. With ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``
+rmw_fastrtps keeps shared memory whatever ``FASTDDS_BUILTIN_TRANSPORTS`` says (measured: the same
+segments appear in /dev/shm), so each run goes into a private network and mount namespace
+(``unshare --net --mount``, root): only a loopback interface, a tmpfs of its own on /dev/shm, and
+discovery range SUBNET, which there reaches loopback alone. Nothing leaves the namespace.
+
+    sudo .venv/bin/python bench/bench_node_latency.py --transports shm udpv4 --rates 1000 --targets node
 """
 
 from __future__ import annotations
@@ -53,12 +63,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+# Inside the private network namespace of --transports (every role inherits it), where SUBNET
+# reaches loopback alone; LOCALHOST would keep shared memory whatever FASTDDS_BUILTIN_TRANSPORTS says.
+ISOLATED = os.environ.get("NPTS_BENCH_ISOLATED") == "1"
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET" if ISOLATED else "LOCALHOST"
 os.environ.setdefault("ROS_DOMAIN_ID", "64")
 
 REPO = Path(__file__).resolve().parents[1]
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 STAMP = struct.Struct("<iI")
+#: Fast DDS files in /dev/shm at the end of each measurement (which transport was really in use).
+SHM_FILES: list[int] = []
 
 
 # --- roles run as subprocesses -------------------------------------------------------------------
@@ -454,6 +469,7 @@ def measure(listener: Listener, target: str, rate_hz: float, seconds: float, nod
         cpu0, t0 = cpu_seconds(target_proc.proc.pid), time.monotonic()
         listener.spin_while(pub)
         cpu1, t1 = cpu_seconds(target_proc.proc.pid), time.monotonic()
+        SHM_FILES.append(sum(f.startswith("fastrtps_") for f in os.listdir("/dev/shm")) if Path("/dev/shm").is_dir() else 0)
         listener.spin_for(1.5)  # stragglers and one more diagnostics message
         sent_line = pub.wait_for("SENT")
         sent = int(sent_line.split()[1])
@@ -463,6 +479,42 @@ def measure(listener: Listener, target: str, rate_hz: float, seconds: float, nod
     return Result(target, rate_hz, sent, len(lat), percentile(lat, 50), percentile(lat, 99),
                   max(lat) / 1e3 if lat else math.nan, 100.0 * (cpu1 - cpu0) / (t1 - t0), dict(listener.diag),
                   dict(listener.diag_active))
+
+
+_TRANSPORT_ENV = {"shm": "DEFAULT", "udpv4": "UDPv4"}
+_ISOLATE = ("ip link set lo up && mount -t tmpfs tmpfs /dev/shm && exec \"$0\" \"$@\"")
+
+
+def run_transports(args: argparse.Namespace) -> int:
+    """The targets once per transport and round, each in a private network and mount namespace."""
+    if os.geteuid() != 0:
+        print("--transports needs root (unshare --net --mount)", file=sys.stderr)
+        return 2
+    rows: list[tuple[str, int, str]] = []
+    load_before = os.getloadavg()[0]
+    for round_ in range(args.rounds):
+        for transport in args.transports:
+            env = {**os.environ, "FASTDDS_BUILTIN_TRANSPORTS": _TRANSPORT_ENV[transport], "NPTS_BENCH_ISOLATED": "1"}
+            cmd = ["unshare", "--net", "--mount", "--propagation", "private", "sh", "-c", _ISOLATE, sys.executable,
+                   __file__, "--seconds", str(args.seconds), "--rates", *map(str, args.rates),
+                   "--targets", *args.targets]
+            print(f"... round {round_ + 1}: {transport} (FASTDDS_BUILTIN_TRANSPORTS={env['FASTDDS_BUILTIN_TRANSPORTS']})",
+                  flush=True)
+            done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+            table = [line for line in done.stdout.splitlines()
+                     if line.split() and line.split()[0] in (*args.targets, "target", "shm_files")]
+            rows += [(transport, round_, line) for line in table]
+            if done.returncode not in (0, 1):
+                print(done.stdout[-2000:] + done.stderr[-2000:], file=sys.stderr)
+                return 2
+    load = max(load_before, os.getloadavg()[0])
+    print(f"\nload average {load:.2f} (1 min, the larger of start and end)")
+    header = next((line for _, _, line in rows if line.split()[0] == "target"), "")
+    print(f"{'transport':<10} {'round':>5} {header}")
+    for transport, round_, line in rows:
+        if line.split()[0] != "target":
+            print(f"{transport:<10} {round_ + 1:>5} {line}")
+    return 0
 
 
 def main() -> int:
@@ -478,7 +530,12 @@ def main() -> int:
                                                           "node_estimation_250"],
                         default=["relay", "raw_relay", "node"],
                         help="what to measure (the checks need relay and node)")
+    parser.add_argument("--transports", nargs="+", choices=sorted(_TRANSPORT_ENV), default=None,
+                        help="compare Fast DDS's default transports (shared memory) with UDPv4 alone (root)")
+    parser.add_argument("--rounds", type=int, default=2, help="with --transports: alternations of the transports")
     args = parser.parse_args()
+    if args.transports:
+        return run_transports(args)
     if args.role == "publisher":
         run_publisher(args.namespace, args.rate, args.seconds, args.wait, npts=args.npts)
         return 0
@@ -499,6 +556,8 @@ def main() -> int:
 
     load = max(load_before, os.getloadavg()[0])
     print()
+    if ISOLATED:
+        print(f"shm_files {max(SHM_FILES, default=0)} Fast DDS files in this namespace's /dev/shm while measuring")
     note = ": UNDER LOAD, the figures are not a quiet machine's" if load > 2 else ""
     print(f"load average {load:.2f} (1 min, the larger of start and end){note}")
     print(f"{'target':<19} {'rate_hz':>8} {'sent':>7} {'recv':>7} {'drops':>6} {'p50_us':>8} {'p99_us':>8} "

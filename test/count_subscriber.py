@@ -22,8 +22,13 @@ def main() -> int:
 
     pkg, _, name = msgtype.split("/")
     cls = getattr(importlib.import_module(f"{pkg}.msg"), name)
+    from npts_roll.ros.startup import joining
+
     rclpy.init()
-    node = rclpy.create_node("count_subscriber")
+    # Bounded: a join that would hang (a stale shared-memory segment) ends this helper with one
+    # line instead of outliving the test; /dev/shm itself is left alone.
+    with joining("count_subscriber", remove=False):
+        node = rclpy.create_node("count_subscriber")
     stamps: list[int] = []
     values: list[float] = []
     last = [time.monotonic()]

@@ -107,6 +107,11 @@ class Harness:
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
 
+        from npts_roll.ros.startup import check_segments
+
+        # A participant that would hang on a never-initialised shared-memory segment fails the
+        # test at once, naming it, instead of hanging the run; the suite removes nothing there.
+        check_segments(f"test harness {name}", remove=False)
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
         self.node = rclpy.create_node(name, context=self.context)

@@ -389,3 +389,21 @@ def test_doctor_removes_only_dead_owners_segments_while_a_node_keeps_running() -
     assert r["doctor_code"] == 0, r
     assert r["alive"] and r["probe"] == "True", r
     assert r["code"] == 130, r
+
+
+def test_the_start_up_check_removes_a_dead_makers_segment_or_names_it(tmp_path: Path) -> None:
+    from npts_roll.ros.startup import StartupError, check_segments
+
+    seg = _segment(tmp_path / "fastrtps_port7000", state=0)
+    # The test suite's helpers remove nothing: the check names the file and stops.
+    with pytest.raises(StartupError, match=r"fastrtps_port7000 \(52400 bytes, uninitialised, no living owner\)"):
+        check_segments("helper", tmp_path, remove=False)
+    assert seg.exists()
+    said = check_segments("roll_node", tmp_path)
+    assert len(said) == 1 and said[0].startswith(f"roll_node: removed {seg}") and not seg.exists()
+    assert check_segments("roll_node", tmp_path) == []  # nothing left to say
+    # A young one may be its maker's, still writing it: named, kept.
+    young = _segment(tmp_path / "fastrtps_port7001", state=0, age_s=0.0)
+    with pytest.raises(StartupError, match="its maker may still be writing it"):
+        check_segments("roll_node", tmp_path)
+    assert young.exists()

@@ -46,10 +46,11 @@ class StartupError(NptsRollError):
     """The process would hang joining DDS; the message names the file and the fix."""
 
 
-def check_segments(prog: str, shm_dir: Path = dds_shm.SHM_DIR) -> list[str]:
+def check_segments(prog: str, shm_dir: Path = dds_shm.SHM_DIR, *, remove: bool = True) -> list[str]:
     """Remove the dead owners' never-initialised segments; raise :class:`StartupError` for the others.
 
-    Returns the lines to print about what was removed.
+    Returns the lines to print about what was removed. ``remove`` False removes nothing and
+    raises for every such segment (the test suite's helpers, which leave /dev/shm alone).
     """
     quick = dds_shm.scan(shm_dir, with_maps=False)
     if not quick.hanging():
@@ -58,14 +59,15 @@ def check_segments(prog: str, shm_dir: Path = dds_shm.SHM_DIR) -> list[str]:
     said: list[str] = []
     blocking: list[dds_shm.Segment] = []
     for seg in found.hanging():
-        if dds_shm.removable(seg, found) and dds_shm.remove([seg], shm_dir):
+        if remove and dds_shm.removable(seg, found) and dds_shm.remove([seg], shm_dir):
             said.append(f"{prog}: removed {seg.describe()}: a Fast DDS shared-memory segment left by a process "
                         "that died while making it, on which every participant would wait for ever")
         else:
             blocking.append(seg)
     if blocking:
         seg = blocking[0]
-        why = ("a living process owns it" if seg.owned else
+        why = ("this process was told to remove nothing" if not remove else
+               "a living process owns it" if seg.owned else
                f"it is {seg.age_s:.1f} s old, its maker may still be writing it")
         raise StartupError(
             f"would hang joining DDS: {seg.describe()} is a Fast DDS shared-memory segment that was never "
@@ -121,12 +123,15 @@ def _watchdog(prog: str, timeout_s: float, shm_dir: Path) -> tuple[int, int] | N
 
 
 @contextmanager
-def joining(prog: str, shm_dir: Path = dds_shm.SHM_DIR) -> Iterator[None]:
-    """Wrap the creation of a DDS participant (the first rclpy node of a context)."""
+def joining(prog: str, shm_dir: Path = dds_shm.SHM_DIR, *, remove: bool = True) -> Iterator[None]:
+    """Wrap the creation of a DDS participant (the first rclpy node of a context).
+
+    ``remove`` is :func:`check_segments`'s.
+    """
     timeout_s = join_timeout_s()
     # NPTS_ROLL_SHM_CHECK=off skips the look at /dev/shm, to see what it prevents (the watchdog stays).
     if os.environ.get("NPTS_ROLL_SHM_CHECK", "on") != "off":
-        for line in check_segments(prog, shm_dir):
+        for line in check_segments(prog, shm_dir, remove=remove):
             print(line, file=sys.stderr, flush=True)
     if threading.current_thread() is not threading.main_thread():
         yield  # signal dispositions belong to the main thread

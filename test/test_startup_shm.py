@@ -407,3 +407,47 @@ def test_the_start_up_check_removes_a_dead_makers_segment_or_names_it(tmp_path: 
     with pytest.raises(StartupError, match="its maker may still be writing it"):
         check_segments("roll_node", tmp_path)
     assert young.exists()
+
+
+@private
+def test_every_dds_verb_exits_2_in_one_line_rather_than_hang() -> None:
+    # The monitor, end-trip, a live replay and the dashboard: the node's bound and message too.
+    r = in_private_shm(f"""
+        seg = zeroed("fastrtps_port7000")
+        lock = Path(str(seg) + "_el")
+        lock.touch()
+        holder = subprocess.Popen([PY, "-c", "import fcntl,sys,time; f=open(sys.argv[1]); "
+                                   "fcntl.flock(f, fcntl.LOCK_EX); print('held', flush=True); time.sleep(200)",
+                                   str(lock)], stdout=subprocess.PIPE, text=True)
+        assert holder.stdout.readline().strip() == "held"
+        verbs = {{
+            "monitor": ["monitor", "--once", "--timeout", "30"],
+            "end-trip": ["end-trip", "--timeout", "30"],
+            "replay": ["replay", {str(REPO / "bags" / "arterial_small")!r}, "--topics", "/floor/imu"],
+            "dashboard": ["dashboard", "--port", "0", "--foxglove-port", "0"],
+        }}
+        out = {{}}
+        for verb, argv in verbs.items():
+            t0 = time.monotonic()
+            p = subprocess.Popen([BIN + "/npts-roll", *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                 text=True)
+            try:
+                so, se = p.communicate(timeout=60)
+                code = p.returncode
+            except subprocess.TimeoutExpired:
+                p.kill()
+                so, se = p.communicate()
+                code = "hung"
+            out[verb] = {{"code": code, "s": time.monotonic() - t0, "stderr": se, "stdout": so}}
+        holder.kill()
+        holder.wait()
+        finish(out)
+    """, timeout_s=400)
+    for verb, got in r.items():
+        assert got["code"] == 2, (verb, got)
+        assert got["s"] < 15.0, (verb, got)
+        lines = [line for line in got["stderr"].splitlines() if line.strip()]
+        assert len(lines) == 1, (verb, got)
+        assert lines[0].startswith(f"npts-roll {verb}: error: would hang joining DDS: /dev/shm/fastrtps_port7000"), \
+            (verb, got)
+        assert "npts-roll doctor" in lines[0], (verb, got)

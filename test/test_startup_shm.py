@@ -451,3 +451,29 @@ def test_every_dds_verb_exits_2_in_one_line_rather_than_hang() -> None:
         assert lines[0].startswith(f"npts-roll {verb}: error: would hang joining DDS: /dev/shm/fastrtps_port7000"), \
             (verb, got)
         assert "npts-roll doctor" in lines[0], (verb, got)
+
+
+def test_doctor_dry_run_lists_and_exit_1_while_a_never_initialised_segment_is_held(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from npts_roll.cli.main import main
+
+    dead = _segment(tmp_path / "fastrtps_port7413", state=2)
+    (tmp_path / "fastrtps_port7413_el").touch()
+    held = _segment(tmp_path / "fastrtps_port7000", state=0)
+    (tmp_path / "fastrtps_port7000_el").touch()
+    holder = _holder(tmp_path / "fastrtps_port7000_el")
+    try:
+        assert main(["doctor", "--dry-run", "--shm-dir", str(tmp_path)]) == 0
+        out = capsys.readouterr()
+        assert f"would remove {dead} (52400 bytes, initialised, no living owner)" in out.out
+        assert dead.exists() and held.exists()
+        assert main(["doctor", "--shm-dir", str(tmp_path)]) == 1  # the held one hangs every opener
+        out = capsys.readouterr()
+        assert f"removed {dead}" in out.out and not dead.exists()
+        assert f"kept {held} (52400 bytes, uninitialised, locked by a living process)" in out.err
+        assert held.exists()
+    finally:
+        holder.kill()
+        holder.wait(timeout=10)
+    assert main(["doctor", "--shm-dir", str(tmp_path)]) == 0  # its owner gone, it goes too
+    assert not held.exists() and not (tmp_path / "fastrtps_port7000_el").exists()

@@ -169,7 +169,11 @@ def _private_shm_reason() -> str:
 
 
 _REASON = _private_shm_reason() if sys.platform == "linux" else "Linux only (/dev/shm, unshare)"
-private = pytest.mark.skipif(bool(_REASON), reason=_REASON)
+
+
+def private(test):  # type: ignore[no-untyped-def]
+    """A test in a private /dev/shm: it starts nodes (slow, out of the quick tier), root only."""
+    return pytest.mark.slow(pytest.mark.skipif(bool(_REASON), reason=_REASON)(test))
 
 
 def in_private_shm(driver: str, timeout_s: float = 120.0, **env: str) -> dict:

@@ -109,7 +109,7 @@ def test_replay_exposure_is_the_monitors_fed_in_chunks() -> None:
     # offline replay's _exposure, fed the whole record, give the same metrics.
     from dataclasses import asdict
 
-    from npts_roll.jobs.replay import _band_limit, _exposure_rows
+    from npts_roll.jobs.replay_stages import _band_limit, _exposure_rows
 
     pred = predictions(fs_hz=500.0, seconds=30.0, gap_at_s=12.0)
     mon = Monitor(fs_hz=500.0, exposure_duration_s=3600.0)

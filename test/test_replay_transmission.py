@@ -194,9 +194,9 @@ def test_batch_clears_every_file_the_replay_writes() -> None:
     # A changed recording is run again into its directory, which batch clears of the replay's own
     # files first: a file it did not know (transmission.csv) would leave the directory "not empty".
     from npts_roll.batch.task import OWN_FILES
-    from npts_roll.jobs import replay
+    from npts_roll.jobs.replay_stages import OUTPUTS
 
-    assert set(replay._OUTPUTS) <= OWN_FILES
+    assert set(OUTPUTS) <= OWN_FILES
 
 
 def _white_gain_one(tmp_path: Path, offset_periods: float) -> tj.TransmissionResult:

@@ -435,6 +435,49 @@ def test_damage_found_while_reading_is_a_bag_error(tmp_path: Path) -> None:
     assert str(streamed.value) == str(whole.value)
 
 
+def _malform_first_message_record(path: Path) -> None:
+    """Give the first Message record of the first chunk a length past the chunk's end, CRC zeroed.
+
+    MCAP layout (https://mcap.dev/spec): magic (8), then records op u8, length u64, content; a
+    Chunk (op 0x06) holds start/end times (16), uncompressed size (8), CRC u32 (0: not checked),
+    compression (u32 length + string), records length u64, then its records.
+    """
+    (storage_file,) = path.glob("*.mcap")
+    data = bytearray(storage_file.read_bytes())
+    p = 8
+    while data[p] != 0x06:
+        p += 9 + int.from_bytes(data[p + 1 : p + 9], "little")
+    crc_at = p + 9 + 24
+    data[crc_at : crc_at + 4] = b"\x00\x00\x00\x00"
+    comp_len = int.from_bytes(data[crc_at + 4 : crc_at + 8], "little")
+    assert comp_len == 0, "the chunk must be uncompressed"
+    q = crc_at + 8 + 8  # the chunk's first record
+    while data[q] != 0x05:
+        q += 9 + int.from_bytes(data[q + 1 : q + 9], "little")
+    data[q + 1 : q + 9] = (1 << 40).to_bytes(8, "little")
+    storage_file.write_bytes(bytes(data))
+
+
+def test_a_malformed_record_in_a_chunk_is_a_bag_error_from_both_mcap_readers(tmp_path: Path) -> None:
+    from npts_roll.io.imu_stream import iter_imu_chunks
+
+    path = tmp_path / "bag"
+    _write_imu_bag(path, _imu(2000, seed=15), storage="mcap")
+    _malform_first_message_record(path)
+    with bags.open_bag(path) as source:
+        with pytest.raises(BagError) as whole:
+            bags.read_imu(source)  # the fast mcap path
+        with pytest.raises(BagError) as streamed:
+            for _ in iter_imu_chunks(source, [bags.resolve_imu_path(source, None)]):  # the streaming replay's
+                pass
+    (storage_file,) = path.glob("*.mcap")
+    # Each names the bag as damaged and the malformed record, and says what to do (bag_source._read_hint).
+    assert str(whole.value).startswith(f"bag {path} is damaged: chunk at byte ")
+    assert f"of {storage_file} holds a malformed record; " in str(whole.value)
+    assert str(streamed.value).startswith(f"bag {path} is damaged: a chunk holds a malformed record; ")
+    assert str(whole.value).split("record; ", 1)[1] == str(streamed.value).split("record; ", 1)[1]
+
+
 def test_empty_bag(tmp_path: Path) -> None:
     path = tmp_path / "empty"
     with bags.write_bag(path) as sink:

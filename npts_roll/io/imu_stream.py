@@ -22,10 +22,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from npts_roll.core.errors import BagError
-from npts_roll.io.bag_source import BagSource, _read_hint
+from npts_roll.io.bag_source import BagSource
 from npts_roll.io.cdr import ImuBatch, decode_imu_buffer, join_raw
 from npts_roll.io.fast_paths import fast_paths_enabled
-from npts_roll.io.mcap_read import _mcap_storages, _scan_mcap_records, damaged_bag, read_chunk_into
+from npts_roll.io.mcap_read import _mcap_storages, damaged_bag, read_chunk_into, scan_records
 from npts_roll.io.message_path import ImuExtractor, ImuPath
 
 if TYPE_CHECKING:
@@ -260,11 +260,9 @@ def _iter_mcap_topic(
         lens = np.empty(cap, np.int64)
         times = np.empty(cap, np.int64)
         n = 0
-        for k, lo, hi in spans:
-            n = int(_scan_mcap_records(buf, lo, hi, per_storage[k], off, lens, times, n))
-            if n < 0:
-                msg = f"bag {source.path} is damaged: a chunk holds a malformed record; {_read_hint(source.path, '')}"
-                raise BagError(msg)
+        with damaged_bag(source, topic):
+            for k, lo, hi in spans:
+                n = scan_records(buf, lo, hi, per_storage[k], off, lens, times, n, chunk="a chunk")
         if n == 0:
             continue
         off, lens, times = off[:n], lens[:n], times[:n]

@@ -93,6 +93,20 @@ def damaged_bag(source: BagSource, topic: str) -> Iterator[None]:
         raise BagError(msg) from err
 
 
+def scan_records(
+    buf: np.ndarray, start: int, end: int, wanted: np.ndarray, out_off: np.ndarray, out_len: np.ndarray,
+    out_time: np.ndarray, n: int, *, chunk: str,
+) -> int:
+    """:func:`_scan_mcap_records`, raising :class:`BagError` ("``chunk`` holds a malformed record") where it fails.
+
+    Called inside :func:`damaged_bag`, which names the bag as damaged and says what to do.
+    """
+    n = int(_scan_mcap_records(buf, start, end, wanted, out_off, out_len, out_time, n))
+    if n < 0:
+        raise BagError(f"{chunk} holds a malformed record")
+    return n
+
+
 def _mcap_storages(source: BagSource) -> list[McapReader] | None:
     """The open mcap storage readers behind ``source``, or None when the fast path does not apply."""
     from rosbags.rosbag2.reader import DirectoryReader
@@ -164,10 +178,8 @@ def read_topic_mcap(source: BagSource, topic: str) -> tuple[np.ndarray, np.ndarr
             assert bio is not None
             for c in chunks:
                 size = read_chunk_into(bio, c, view, pos, path=st.path, decompress=decompress)
-                n = int(_scan_mcap_records(buf, pos, pos + size, wanted, off, lens, times, n))
-                if n < 0:
-                    msg = f"chunk at byte {c.chunk_start_offset} of {st.path} holds a malformed record"
-                    raise BagError(msg)
+                n = scan_records(buf, pos, pos + size, wanted, off, lens, times, n,
+                                 chunk=f"chunk at byte {c.chunk_start_offset} of {st.path}")
                 pos += size
     off, lens, times = off[:n], lens[:n], times[:n]
     # Log-time order across chunks and files; a stable sort keeps storage order for equal times.

@@ -125,7 +125,8 @@ class Monitor:
         self._welch_template = welch
         self._n_segments = n_segments
         self._exposure_duration_s = exposure_duration_s
-        self._gate: RateGate[Predictions] = RateGate(lambda p: p.stamp_ns)
+        self._gate: RateGate[Predictions] = RateGate(lambda p: p.stamp_ns, feed=self._feed, on_rate=self._rate_found,
+                                                     rate_known=fs_hz is not None)
         self._fs_hz: float | None = None
         self._rate: RateEstimate | None = None
         self._choice: WelchChoice | None = None
@@ -181,19 +182,14 @@ class Monitor:
         if self._exposure is not None:
             self._exposure.reset()
 
+    def _rate_found(self, rate: RateEstimate) -> None:
+        self._rate = rate
+        self._configure(rate.rate_hz)
+
     def push(self, pred: Predictions) -> None:
         if len(pred) == 0:
             return
-        if self._fs_hz is None:
-            ready = self._gate.offer(pred)
-            if ready is None:
-                return
-            self._rate, pending = ready
-            self._configure(self._rate.rate_hz)
-            for p in pending:
-                self._feed(p)
-            return
-        self._feed(pred)
+        self._gate.push(pred)
 
     def _feed(self, pred: Predictions) -> None:
         # Restart the spectral windows at every model restart within this chunk.

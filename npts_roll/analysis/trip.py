@@ -132,7 +132,9 @@ class TripExposure:
         self.rates_hz: list[float] = []
         self._fs_hz: float | None = None
         self._streams: dict[str, _AxisStream] = {}
-        self._gate: RateGate[_Columns] = RateGate(lambda p: p.stamp_ns)
+        self._gate: RateGate[_Columns] = RateGate(lambda p: p.stamp_ns, feed=self._feed,
+                                                  on_rate=lambda rate: self._configure(rate.rate_hz),
+                                                  rate_known=fs_hz is not None)
         if fs_hz is not None:
             self._configure(float(fs_hz))
 
@@ -163,16 +165,7 @@ class TripExposure:
         pred = _Columns(np.asarray(stamp_ns), np.asarray(status), dict(series))
         if len(pred) == 0:
             return
-        if self._fs_hz is None:
-            ready = self._gate.offer(pred)
-            if ready is None:
-                return
-            rate, pending = ready
-            self._configure(rate.rate_hz)
-            for p in pending:
-                self._feed(p)
-            return
-        self._feed(pred)
+        self._gate.push(pred)
 
     def _feed(self, pred: _Columns) -> None:
         stamps = pred.stamp_ns

@@ -279,7 +279,7 @@ def test_a_signal_during_a_hung_join_ends_the_node_within_2_s(sig: int) -> None:
         while time.monotonic() - t0 < 60 and not maps_file(pid, seg.name):
             time.sleep(0.05)
         in_join = maps_file(pid, seg.name)
-        time.sleep(3.0)  # well inside the join, which never returns
+        time.sleep(max(1.0, 8.0 - (time.monotonic() - t0)))  # 8 s into the start (the target), inside the join
         os.kill(pid, {int(sig)})
         t1 = time.monotonic()
         try:

@@ -137,7 +137,9 @@ class TripExposure:
         self.patients: list[PatientSegment] = []
         self._fs_hz: float | None = None
         self._streams: dict[str, _AxisStream] = {}
-        self._gate: RateGate[_Columns] = RateGate(lambda p: p.stamp_ns)
+        self._gate: RateGate[_Columns] = RateGate(lambda p: p.stamp_ns, feed=self._feed,
+                                                  on_rate=lambda rate: self._configure(rate.rate_hz),
+                                                  rate_known=fs_hz is not None)
         if fs_hz is not None:
             self._configure(float(fs_hz))
 
@@ -168,16 +170,7 @@ class TripExposure:
         pred = _Columns(np.asarray(stamp_ns), np.asarray(status), dict(series))
         if len(pred) == 0:
             return
-        if self._fs_hz is None:
-            ready = self._gate.offer(pred)
-            if ready is None:
-                return
-            rate, pending = ready
-            self._configure(rate.rate_hz)
-            for p in pending:
-                self._feed(p)
-            return
-        self._feed(pred)
+        self._gate.push(pred)
 
     def set_patient(self, mass_kg: float, given: bool, *, wall_ns: int | None = None) -> bool:
         """The patient weight in the model from the next sample on; True when that starts a segment.

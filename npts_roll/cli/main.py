@@ -97,6 +97,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "trips": ("npts_roll.cli.trips", "list the trips in a node's journal, or write one trip's report"),
     "end-trip": ("npts_roll.cli.end_trip", "end the running node's trip (its trip/end service)"),
     "start-trip": ("npts_roll.cli.start_trip", "end the node's trip and give the next patient's weight"),
+    "doctor": ("npts_roll.cli.doctor", "remove the Fast DDS shared-memory segments no living process owns"),
 }
 
 

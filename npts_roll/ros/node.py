@@ -70,11 +70,13 @@ values (``model.r_m`` with ``model.h_m``) together with ``set_parameters_atomica
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import signal
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import Any
 
@@ -97,10 +99,10 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.signals import SignalHandlerOptions, install_signal_handlers
 from sensor_msgs.msg import Imu, JointState
 
 from ..analysis.spectra import WelchConfig
-from ..core import patient
 from ..core.errors import NptsRollError, ParameterError
 from ..core.params import ROS_PREFIX
 from ..core.pipeline import N_COLS, Counters, Pipeline, Predictions
@@ -110,6 +112,7 @@ from ..jobs.settings import ParamSpec, Settings, check_values, field_docs, load_
 from .estimation import EstimationPath
 from .imu_path import ImuThread, ImuThreadGroup, SampleLock, private_api_problem
 from .spectra_publisher import SpectraPublisher
+from .startup import StartupError, joining
 from .trip import TripKeeper
 
 NS_PER_S = 1_000_000_000
@@ -131,8 +134,8 @@ def descriptor(spec: ParamSpec) -> ParameterDescriptor:
     return d
 
 
-_REBUILD_PREFIXES = (ROS_PREFIX, "conditioning.")
-_REBUILD_NAMES = ("dt_s", "integrator_scheme", patient.PARAM)
+_REBUILD_PREFIXES = (ROS_PREFIX, "conditioning.", "patient.", "band.")
+_REBUILD_NAMES = ("dt_s", "integrator_scheme")
 #: Python's thread switch interval in the roll_node process [s] (the default is 5 ms).
 _GIL_SWITCH_S = 0.0005
 #: How often the executor hands the queued rows to the monitor [s].
@@ -185,10 +188,12 @@ class RollNode(Node):
     it is written for.
     """
 
-    def __init__(self, *, imu_thread: bool | None = None, **kwargs: Any) -> None:
-        super().__init__(topics.NODE_NAME, **kwargs)
+    def __init__(self, *, imu_thread: bool | None = None, joining: AbstractContextManager[Any] | None = None,
+                 **kwargs: Any) -> None:
+        # ``joining`` wraps the participant's creation (npts_roll.ros.startup.joining, from main()).
+        with joining or contextlib.nullcontext():
+            super().__init__(topics.NODE_NAME, **kwargs)
         self._sample_lock = SampleLock()
-        self._handed: tuple[Predictions | None, NodeSettings | None] = (None, None)
         self._input_stopped = False
         self._specs = {s.name: s for s in parameter_specs()}
         self._values: dict[str, Any] = {name: s.default for name, s in self._specs.items()}
@@ -268,11 +273,9 @@ class RollNode(Node):
         self.trip = TripKeeper(self, settings=lambda: self.settings, counters=self._trip_counters, qos=low_qos,
                                clock=self._steady)
         self.spectra.listeners.append(self.trip.push)
-        resumed_kg = self.trip.resumed_weight_kg
-        if resumed_kg is not None and s.patient_mass_kg is None:  # a restart keeps the patient's weight
-            self.get_logger().info(f"{patient.PARAM} {resumed_kg:g} kg taken up from the resumed trip")
-            self.set_parameters([Parameter(patient.PARAM, Parameter.Type.DOUBLE, resumed_kg)])
-        self.get_logger().info(
+        self.trip.take_up_weight(s)  # a restart keeps the resumed trip's patient weight
+        # Logged by main() once the signal handlers are in place: a signal after "ready" is a clean stop.
+        self.ready_line = (
             f"npts_roll roll_node ready: {self.resolve_topic_name(topics.IMU)} ({s.imu_qos.reliability}, depth "
             f"{s.imu_qos.depth}) -> {self.resolve_topic_name(topics.NPTS_ACCEL)}, "
             f"{self.resolve_topic_name(topics.PATIENT_ACCEL)}, {self.resolve_topic_name(topics.NPTS_STATE)} "
@@ -388,18 +391,12 @@ class RollNode(Node):
         settings = NodeSettings.from_values(candidate)  # validated by the on-set callback: cannot fail
         with self._locked():
             self._apply(settings, changed)
-        (rows, old), self._handed = self._handed, (None, settings)
-        if rows is not None:  # outside the lock: the trip reads the counters under it
-            self.trip.push(rows, settings=old)
 
     def _apply(self, settings: NodeSettings, changed: set[str]) -> None:
         """Apply validated settings between two samples (the caller holds the lock)."""
         old = self.settings
-        rebuild = any(n.startswith(_REBUILD_PREFIXES) or n in _REBUILD_NAMES for n in changed)
-        if rebuild:  # the trip takes the old model's queued rows under the old settings (its patient weight)
-            self._handed = (self.spectra.take(), old)
         self.settings = settings
-        if rebuild:
+        if any(n.startswith(_REBUILD_PREFIXES) or n in _REBUILD_NAMES for n in changed):
             counters: Counters = self.pipeline.counters
             self.pipeline = settings.make_pipeline()
             self.pipeline.counters = counters
@@ -614,7 +611,7 @@ def check_ros_args(argv: Sequence[str]) -> Settings:
 def _record_signals() -> list[int]:
     """Remember SIGINT and SIGTERM as they come, under rclpy's own handlers.
 
-    rclpy's handlers (installed by ``rclpy.init``) shut the context down and then call the handler
+    rclpy's handlers (installed once the node is made) shut the context down and then call the handler
     that was there before them (rclpy ``signal_handler.cpp``): this one, which only records the
     signal, so that :func:`main` can exit 128 + its number as a shell expects (130, 143).
     """
@@ -644,16 +641,23 @@ def main(args: list[str] | None = None) -> int:
     # waits up to 5 ms for the other to reach a switch point, longer than a 1 kHz sample interval.
     sys.setswitchinterval(_GIL_SWITCH_S)
     signals = _record_signals()
-    rclpy.init(args=args)
+    # rclpy's handlers come after the participant is made: until then a signal takes its default
+    # action (npts_roll.ros.startup.joining), as no Python handler runs while DDS joins.
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node: RollNode | None = None
     code = 0
     try:
-        node = RollNode()
+        node = RollNode(joining=joining(topics.NODE_NAME))
+        install_signal_handlers(SignalHandlerOptions.ALL)
+        node.get_logger().info(node.ready_line)
         rclpy.spin(node)
     except KeyboardInterrupt:
         signals.append(int(signal.SIGINT))  # raised where rclpy's handler was not in place yet
     except ExternalShutdownException:
         pass
+    except StartupError as exc:
+        print(f"{topics.NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
+        code = exc.exit_code
     except (NptsRollError, ParameterException) as exc:
         rclpy.logging.get_logger(topics.NODE_NAME).error(f"invalid parameters: {exc}")
         code = 2

@@ -64,8 +64,11 @@ class SpectraPublisher:
         self.metrics_msg = JointState()
         self.metrics_msg.name = topics.metrics_names()
         self.psd_msgs: dict[str, Float64MultiArray] = {}
-        #: Also handed every flushed block, outside the lock (the node's trip).
-        self.listeners: list[Callable[[Predictions], None]] = []
+        #: Also handed every flushed block, outside the lock (the node's trip), with the settings it was
+        #: made under when those are no longer in force (None: the current ones).
+        self.listeners: list[Callable[[Predictions, Settings | None], None]] = []
+        self._settings = settings
+        self._taken: list[tuple[Predictions, Settings]] = []
         self.restart(settings)
 
     def add(self, stamp_ns: int, code: int, row: np.ndarray) -> bool:
@@ -80,8 +83,12 @@ class SpectraPublisher:
         return True
 
     def restart(self, settings: Settings) -> None:
-        """A new monitor, and the queued rows (of the old model) dropped; the caller holds the lock."""
-        self._n_buf = 0
+        """A new monitor; the queued rows (of the old model) kept from it, for the listeners alone at
+        the next flush with the old settings (the trip counts them under the old patient weight
+        instead of losing them); the caller holds the lock."""
+        rows = self.take()
+        if rows is not None:
+            self._taken.append((rows, self._settings))
         # The patient band (analysis.patient_band) restarts with the model; made once the rate is known.
         self._settings = settings
         self.band: PatientBand | None = None
@@ -111,13 +118,18 @@ class SpectraPublisher:
     def flush(self) -> None:
         """Hand the waiting rows to the monitor (executor thread; only the copy holds the lock)."""
         with self._locked():
+            taken, self._taken = self._taken, []
             n = self._n_buf
             self._n_buf = 0
-            if n == 0 or (self.monitor is None and not self.listeners):
-                return
-            pred = Predictions.from_rows(self._buf_stamp[:n].copy(), self._buf_status[:n].copy(), self._buf_rows[:n].copy())
+            pred = None if n == 0 or (self.monitor is None and not self.listeners) else Predictions.from_rows(
+                self._buf_stamp[:n].copy(), self._buf_status[:n].copy(), self._buf_rows[:n].copy())
+        for rows, old in taken:
+            for listener in self.listeners:
+                listener(rows, old)
+        if pred is None:
+            return
         for listener in self.listeners:
-            listener(pred)
+            listener(pred, None)
         if self.monitor is None:
             return
         try:

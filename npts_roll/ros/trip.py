@@ -25,11 +25,13 @@ from typing import Any
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from rclpy.clock import Clock
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from ..analysis.trip import TripExposure
+from ..core import patient
 from ..core.errors import JournalError
 from ..core.pipeline import Predictions
 from ..io import topics
@@ -317,6 +319,13 @@ class TripKeeper:
             out["patient.weight_given"] = 1.0 if trip.exposure.patients[-1].given else 0.0
         out["patient.weight_segments"] = float(len(s["patient_segments"]))
         return [out[n] for n in topics.TRIP_NAMES]
+
+    def take_up_weight(self, settings: Settings) -> None:
+        """A node restarted without a weight takes the resumed trip's up again (its own parameter)."""
+        kg = self.resumed_weight_kg
+        if kg is not None and settings.patient_mass_kg is None:
+            self._log.info(f"{patient.PARAM} {kg:g} kg taken up from the resumed trip")
+            self._node.set_parameters([Parameter(patient.PARAM, Parameter.Type.DOUBLE, kg)])
 
     @property
     def resumed_weight_kg(self) -> float | None:

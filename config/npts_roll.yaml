@@ -78,7 +78,7 @@ roll_node:
 
     # --- Online estimation (off unless estimation.measure names an IMU topic) (ro) -----------
     estimation.measure: ''  # measured IMU topics: npts/imu, patient/imu (comma separated); empty = off
-    estimation.estimate: ''  # parameters corrected; empty = K, C (+ k, c with patient/imu)
+    estimation.estimate: ''  # parameters corrected; empty = all four (K, C, k, c)
     estimation.prior_rel_sd: 0.3  # prior sd of ln K, ln C, ln k, ln c (0.3 = 30 %)
     estimation.walk_rel_per_sqrt_s: 0.01  # random walk of the log parameters [1/sqrt(s)]
     estimation.accel_noise_m_s2: 0.02  # measured IMUs' accelerometer noise sd per sample [m/s^2]
@@ -87,7 +87,7 @@ roll_node:
     estimation.floor_gyro_noise_rad_s: 0.002  # floor IMU gyro noise sd per sample [rad/s]
     estimation.model_accel_m_s2_per_sqrt_hz: 0.002  # unmodelled acceleration, white [m/s^2/sqrt(Hz)]
     estimation.min_excitation: 3.0  # parameters learn while floor RMS > this x its IMU noise
-    estimation.resolved_variance_ratio: 0.25  # resolved: posterior/prior variance below this
+    estimation.resolved_variance_ratio: 0.025  # resolved: posterior/prior variance below this
     estimation.fit_window_s: 2.0  # window of the fit diagnostic (NIS) [s]
     estimation.fit_tail: 0.001  # tail probability of each chi-square bound
     estimation.stamp_offset_s: 0.0  # measured IMU stamp + this = floor IMU time [s]

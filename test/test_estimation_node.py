@@ -83,12 +83,17 @@ class EstimateClient:
 
 def offline_estimates(rt: Any) -> tuple[np.ndarray, Predictions]:
     """The offline Estimator's estimates of the road test (floor and NPTS IMUs, max_delay_s 5)."""
+    t, pred, _ = offline_estimator(rt)
+    return t, pred
+
+
+def offline_estimator(rt: Any) -> tuple[np.ndarray, Predictions, Estimator]:
     _, pred = Pipeline().push_batch(rt.floor.stamp_ns, rt.floor.acc, rt.floor.gyro)
     est = Estimator(config=EstimatorConfig(measure=("npts",), max_delay_s=5.0))
     est.push_measured_batch("npts", rt.npts.stamp_ns, rt.npts.acc, rt.npts.gyro)
     est.push_floor(pred.stamp_ns, pred.status, pred.raw)
     t, rows = est.take()
-    return t, Predictions.from_rows(t, np.zeros(t.size, dtype=np.int8), rows[:, :18])
+    return t, Predictions.from_rows(t, np.zeros(t.size, dtype=np.int8), rows[:, :18]), est
 
 
 def test_node_estimates_equal_the_offline_estimator(harness: Harness) -> None:
@@ -116,7 +121,7 @@ def test_node_estimates_equal_the_offline_estimator(harness: Harness) -> None:
         client.close()
     assert code == 130, proc.output  # SIGINT: 130, as docs/cli.md says
 
-    t, offline = offline_estimates(rt)
+    t, offline, offline_est = offline_estimator(rt)
     stamps = sorted(client.npts)
     idx = np.searchsorted(t, stamps)
     assert np.array_equal(t[idx], stamps)
@@ -133,12 +138,15 @@ def test_node_estimates_equal_the_offline_estimator(harness: Harness) -> None:
     values = dict(zip(msg.name, msg.position, strict=True))
     assert values["K_n_per_m"] == pytest.approx(TRUTH.K_n_per_m, rel=0.05)
     assert values["K_n_per_m.resolved"] == 1.0
-    assert values["k_n_per_m"] == pytest.approx(RollParams().k_n_per_m, rel=1e-9)
-    assert values["k_n_per_m.resolved"] == 0.0
+    # The mattress (at its prior here) and where the patient estimate comes from, as offline.
+    final = {p.name: p for p in offline_est.parameters()}
+    assert values["k_n_per_m.resolved"] == float(final["k_n_per_m"].resolved)
+    assert values["patient.from_filter"] == float(offline_est.patient_from_filter)
+    assert values["numerical_restarts"] == 0.0
     last = client.diag[-1]
     kv = {v.key: v.value for v in last.values}
     assert "fit.nis_per_dof" in kv and "parameter.K_n_per_m" in kv
-    assert "unresolved (held at prior)" in kv["parameter.k_n_per_m"]
+    assert (kv["patient.source"] == "filter") is offline_est.patient_from_filter
     assert float(kv["measurements.updates"]) > 0
 
 

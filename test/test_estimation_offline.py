@@ -57,7 +57,11 @@ def test_offline_replay_writes_estimates_parameters_and_tracks(bag: Path, tmp_pa
         topics = source.topics()
         assert topics["/estimate/npts/accel"] == "geometry_msgs/msg/AccelStamped"
         assert topics["/estimate/patient/accel"] == "geometry_msgs/msg/AccelStamped"
-    assert summary["outputs_written"] == 5 * summary["answered"]
+        assert topics["/estimate/parameters"] == "sensor_msgs/msg/JointState"
+        assert topics["/diagnostics"] == "diagnostic_msgs/msg/DiagnosticArray"
+    # Five outputs per answered sample, and the parameters and status once a second of the 8 s
+    # record (at 1..7 s and at the end).
+    assert summary["outputs_written"] == 5 * summary["answered"] + 2 * 8
 
 
 def test_a_measured_topic_the_bag_lacks_is_refused(tmp_path: Path) -> None:
@@ -147,7 +151,7 @@ def test_estimates_streamed_in_pieces_equal_the_whole_record_path(bag: Path, tmp
         assert est["parameters"][name]["value"] == pytest.approx(whole.rows[-1, COL_PARAM][i], rel=1e-12)
     assert est["measurements"]["updates"] == whole.estimator.counts["updates"]
     assert est["patient_vertical_rms_m_s2"] == pytest.approx(float(np.std(ref.patient_vertical_m_s2)), rel=1e-9)
-    assert summary["outputs_written"] == 5 * summary["answered"]
+    assert summary["outputs_written"] == 5 * summary["answered"] + 2 * 8
 
 
 def _synthetic_floor(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

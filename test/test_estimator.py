@@ -14,6 +14,7 @@ from npts_roll.core.errors import ParameterError
 from npts_roll.core.estimator import (
     COL_PARAM,
     COL_PARAM_RATIO,
+    COL_PATIENT_FROM_FILTER,
     PARAM_NAMES,
     Estimator,
     EstimatorConfig,
@@ -57,29 +58,55 @@ def road() -> RoadTest:
     return road_test(TRUTH, duration_s=12.0, seed=3)
 
 
-def test_finds_stiffness_and_damping_from_the_npts_imu(road: RoadTest) -> None:
+def _inside(p: object, truth: float, z: float = 1.96) -> bool:
+    """Whether ``truth`` lies in the estimate's stated interval (log-normal, as summary.json's)."""
+    value, sd = p.value, p.sd  # type: ignore[attr-defined]
+    return bool(abs(np.log(truth / value)) <= z * sd / value)
+
+
+def test_default_learns_all_four_from_the_npts_imu_and_waits_for_the_mattress(road: RoadTest) -> None:
     est, t, rows, pred = _estimate(road, EstimatorConfig(measure=("npts",)))
     params = {p.name: p for p in est.parameters()}
     # Issue target: K and C within 5 % within 60 s of road; here after 12 s.
     for name in ("K_n_per_m", "C_ns_per_m"):
         assert params[name].value == pytest.approx(getattr(TRUTH, name), rel=0.05), name
         assert params[name].resolved
-        assert params[name].variance_ratio < 0.01
-    # From the NPTS IMU alone the mattress is a consider parameter: at its prior, unresolved.
+    # The mattress, 25 % and 15 % off its prior, learnt through the patient's absorber effect on
+    # the NPTS: the truth inside the stated 95 % interval, and much nearer than the prior.
     for name in ("k_n_per_m", "c_ns_per_m"):
-        assert params[name].value == pytest.approx(getattr(DEFAULT, name), rel=1e-9)
-        assert not params[name].resolved and not params[name].estimated
-        # Held, it reports its prior's standard deviation, not the filter's zero.
-        assert params[name].sd == pytest.approx(0.3 * getattr(DEFAULT, name), rel=1e-9)
-        assert params[name].variance_ratio == pytest.approx(1.0)
+        p = params[name]
+        assert p.estimated and p.resolved, p
+        assert _inside(p, getattr(TRUTH, name)), p
+        assert abs(p.value / getattr(TRUTH, name) - 1) < 0.5 * abs(p.prior / getattr(TRUTH, name) - 1), p
     assert est.fit().ok, est.fit().message
-    # The estimated patient is closer to the truth than the open-loop prediction with the
-    # default parameters (k and c are still the defaults here, so not by the full factor).
+    # The patient estimate: the open loop's (the pipeline's own rows) until k and c are resolved
+    # (a standard deviation below 4.7 % of a 30 % prior), the filter's after; then far nearer the
+    # recorded patient than the open loop.
+    from_filter = rows[:, COL_PATIENT_FROM_FILTER] > 0.5
+    sd_rel = 0.3 * np.sqrt(rows[:, COL_PARAM_RATIO][:, 2:])
+    np.testing.assert_array_equal(from_filter, np.all(sd_rel < 0.3 * np.sqrt(0.025), axis=1))
+    opened = int(np.argmax(from_filter))
+    assert 0 < opened < 0.75 * t.size and from_filter[opened:].all()
     est_pred = Predictions.from_rows(t, np.zeros(t.size, dtype=np.int8), rows[:, :18])
-    late = slice(t.size // 2, None)
+    np.testing.assert_array_equal(est_pred.patient_vertical_m_s2[~from_filter], pred.patient_vertical_m_s2[~from_filter])
+    assert not np.array_equal(est_pred.npts_vertical_m_s2[~from_filter], pred.npts_vertical_m_s2[~from_filter])
+    late = slice(opened, None)
     err_est = np.sqrt(np.mean((est_pred.patient_vertical_m_s2[late] - road.patient_vertical_m_s2[late]) ** 2))
     err_open = np.sqrt(np.mean((pred.patient_vertical_m_s2[late] - road.patient_vertical_m_s2[late]) ** 2))
-    assert err_est < 0.9 * err_open
+    assert err_est < err_open / 3.0  # the issue's target
+    assert est.patient_from_filter
+
+
+def test_held_mattress_reports_its_prior_uncertainty(road: RoadTest) -> None:
+    est, _, rows, _ = _estimate(road, EstimatorConfig(measure=("npts",), estimate=PARAM_NAMES[:2]))
+    params = {p.name: p for p in est.parameters()}
+    for name in ("k_n_per_m", "c_ns_per_m"):
+        p = params[name]
+        assert not p.resolved and not p.estimated
+        # Held, it reports its prior's standard deviation (30 % of 8000 N/m, 60 N s/m), not zero.
+        assert p.sd == pytest.approx(0.3 * {"k_n_per_m": 8000.0, "c_ns_per_m": 60.0}[name], rel=1e-9)
+    # Nothing to wait for: the patient estimate is the filter's from the start.
+    assert np.all(rows[:, COL_PATIENT_FROM_FILTER] == 1.0)
 
 
 def _a_w(x: np.ndarray) -> float:
@@ -94,7 +121,7 @@ def test_with_the_true_mattress_held_the_npts_imu_meets_the_patient_targets(road
     # and the patient estimate must be the model's at the truth, not an average over the held
     # parameters' prior spread (which attenuated it: a_w 9 % low, 15 times the open-loop error).
     prior = DEFAULT.replace(k_n_per_m=TRUTH.k_n_per_m, c_ns_per_m=TRUTH.c_ns_per_m)
-    _, t, rows, pred = _estimate(road, EstimatorConfig(measure=("npts",)), prior=prior)
+    _, t, rows, pred = _estimate(road, EstimatorConfig(measure=("npts",), estimate=PARAM_NAMES[:2]), prior=prior)
     est = Predictions.from_rows(t, np.zeros(t.size, dtype=np.int8), rows[:, :18]).patient_vertical_m_s2
     truth = road.patient_vertical_m_s2
     late = slice(t.size // 2, None)
@@ -213,8 +240,8 @@ def test_invalid_configuration_is_refused(kwargs: dict[str, object], match: str)
         EstimatorConfig(**kwargs)  # type: ignore[arg-type]
 
 
-def test_default_estimates_follow_what_is_measured() -> None:
-    assert EstimatorConfig(measure=("npts",)).estimate == PARAM_NAMES[:2]
+def test_default_estimates_all_four() -> None:
+    assert EstimatorConfig(measure=("npts",)).estimate == PARAM_NAMES
     assert EstimatorConfig(measure=("patient", "npts")).estimate == PARAM_NAMES
     assert EstimatorConfig(measure=("npts",), estimate=("k_n_per_m", "K_n_per_m")).estimate == ("K_n_per_m",
                                                                                                  "k_n_per_m")
@@ -229,7 +256,6 @@ def test_noise_figures_reach_the_filter() -> None:
     est, _, _, _ = _estimate(noisy, EstimatorConfig(measure=("npts",), accel_noise_m_s2=0.2, gyro_noise_rad_s=0.02,
                                                     floor_accel_noise_m_s2=0.2, floor_gyro_noise_rad_s=0.02))
     assert est.fit().ok, est.fit().message
-    assert COL_PARAM.start is not None
 
 
 def test_updates_at_a_lower_rate_keep_the_estimate_and_every_floor_row(road: RoadTest) -> None:

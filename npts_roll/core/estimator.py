@@ -88,13 +88,26 @@ from .estimator_kernel import (
     COL_PARAM,
     COL_PARAM_RATIO,
     COL_PARAM_SD,
+    COL_PATIENT_FROM_FILTER,
+    COL_PATIENT_Y,
     ES_AT_RESTART,
     ES_GATED,
     ES_LATE,
+    ES_RESTARTS,
+    ES_S_GATED,
+    ES_S_LAST_NS,
+    ES_S_LATE,
+    ES_S_UPDATES,
+    ES_SITE,
+    ES_SITE_SIZE,
     ES_SIZE,
     ES_STARTED,
     ES_UPDATES,
     MEAS_NAMES,
+    MON_PP,
+    MON_SIZE,
+    MON_YP,
+    MON_YY,
     N_EST_COLS,
     N_PARAM,
     N_X,
@@ -119,9 +132,14 @@ class EstimatorConfig:
     measure: tuple[str, ...] = ("npts",)
     #: Parameters the measurements correct (PARAM_NAMES); the others are held exactly at their
     #: prior (the estimate is the model's at that value; their prior standard deviation is what
-    #: they report). Empty: K and C, and k and c only when the patient is measured; from an NPTS
-    #: IMU alone the mattress acts through the patient's 1 % of the mass, a signal below any
-    #: realistic model error. The patient estimate is then only as good as the prior k and c.
+    #: they report). Empty: all four. From an NPTS IMU alone the mattress acts through the
+    #: patient's 1 % of the mass, but that mass is nearly tuned to the NPTS vertical mode (an
+    #: absorber), and tens of seconds of road resolve k and c. Until both are resolved the
+    #: patient estimate is the open loop's (the pipeline's at the priors), and the status says
+    #: so: the filter's patient at a mattress it has not resolved averages responses at
+    #: resonances far apart (the cubature points of a wide k) and was up to 1.9 times the open
+    #: loop's error in the first 30 s of a record (bench/bench_estimator.py); resolved, it is
+    #: the truth's to the sensor noise.
     estimate: tuple[str, ...] = ()
     #: Prior standard deviation of ln K, ln C, ln k, ln c (relative, 0.3 = 30 %).
     prior_rel_sd: float = 0.3
@@ -139,8 +157,11 @@ class EstimatorConfig:
     #: IMU's noise (RMS over about a second): noise alone is no excitation, and a parked vehicle's
     #: floor noise would otherwise be read as motion that the NPTS failed to follow.
     min_excitation: float = 3.0
-    #: A parameter is resolved when its posterior variance is below this fraction of its prior's.
-    resolved_variance_ratio: float = 0.25
+    #: A parameter is resolved when its posterior variance is below this fraction of its prior's
+    #: (0.025 of a 30 % prior: a standard deviation below 4.7 %). At a quarter (15 %) the mattress
+    #: of a 30 s record read "resolved" with c 190 % off: its early posterior is narrower than its
+    #: error, and the patient estimate waits for k and c resolved.
+    resolved_variance_ratio: float = 0.025
     #: Window of the fit diagnostic [s].
     fit_window_s: float = 2.0
     #: Tail probability of each chi-square bound of the fit diagnostic.
@@ -165,7 +186,7 @@ class EstimatorConfig:
             raise ParameterError(f"measure must name one or both of {', '.join(SITES)} once each, got {measure!r}")
         estimate = tuple(self.estimate)
         if not estimate:
-            estimate = PARAM_NAMES if "patient" in measure else PARAM_NAMES[:2]
+            estimate = PARAM_NAMES
         if any(e not in PARAM_NAMES for e in estimate) or len(set(estimate)) != len(estimate):
             raise ParameterError(f"estimate must name some of {', '.join(PARAM_NAMES)} once each, got {estimate!r}")
         object.__setattr__(self, "estimate", tuple(n for n in PARAM_NAMES if n in estimate))
@@ -246,6 +267,26 @@ def chi2_bounds(dof: int, tail: float) -> tuple[float, float]:
     return float(chi2.ppf(tail, dof)), float(chi2.isf(tail, dof))
 
 
+#: Window over which :meth:`Estimator.blind` compares the counters [s] (a WARN within 5 s needs
+#: the window plus a 1 Hz status period to be under 5 s).
+BLIND_WINDOW_S = 2.0
+BLIND_WINDOW_NS = round(BLIND_WINDOW_S * 1e9)
+BLIND_SNAPSHOT_NS = 250_000_000
+#: Fewer usable measurements per second than this cannot follow the NPTS modes (1.5-15 Hz).
+MIN_UPDATE_RATE_HZ = 20.0
+#: A roll-rate correlation below this says the IMU is mounted reversed.
+REVERSED_CORRELATION = -0.5
+
+
+@dataclass(frozen=True)
+class BlindReason:
+    """One reason the filter cannot see through a measured IMU (site empty: the filter's own)."""
+
+    site: str
+    code: str
+    message: str
+
+
 @dataclass
 class MeasuredCounters:
     by_status: dict[str, int] = field(default_factory=lambda: dict.fromkeys(STATUS_NAMES, 0))
@@ -305,6 +346,12 @@ class Estimator:
         self._q_rate[5] = q_model
         self._estimated = np.array([n in cfg.estimate for n in PARAM_NAMES], dtype=np.bool_)
         self._q_rate[6:] = np.where(self._estimated, cfg.walk_rel_per_sqrt_s ** 2, 0.0)
+        #: The estimated mattress parameters the patient estimate waits for (resolved).
+        self.patient_gate = tuple(n for n in ("k_n_per_m", "c_ns_per_m") if n in cfg.estimate)
+        self._gate_idx = np.array([PARAM_NAMES.index(n) for n in self.patient_gate], dtype=np.int64)
+        self._gate_ratio = cfg.resolved_variance_ratio
+        #: Whether the last estimate row's patient outputs were the filter's.
+        self.patient_from_filter = not self.patient_gate
         self._r_var = np.zeros((len(SITES), N_Y))
         self._r_var[:, 0:2] = cfg.accel_noise_m_s2 ** 2
         # The predicted lateral acceleration carries the floor's sway sample itself (_measure).
@@ -314,6 +361,12 @@ class Estimator:
         self._offset_ns = round(cfg.stamp_offset_s * 1e9)
         self._max_delay_ns = round(cfg.max_delay_s * 1e9)
         self._es = np.zeros(ES_SIZE, dtype=np.int64)
+        self._mon = np.zeros((len(SITES), MON_SIZE))
+        # Blindness: snapshots (floor stamp, kernel counters) every
+        # BLIND_SNAPSHOT_S of floor time, compared over BLIND_WINDOW_S (:meth:`blind`).
+        self._snaps: deque[tuple[int, np.ndarray]] = deque()
+        self._excited = False
+        self._first_ns = -1
         self._exc = np.zeros(2)
         self._exc_threshold = np.array([(cfg.min_excitation * cfg.floor_accel_noise_m_s2) ** 2,
                                         (cfg.min_excitation * cfg.floor_gyro_noise_rad_s) ** 2])
@@ -341,7 +394,8 @@ class Estimator:
         self._update_ns = round(1e9 / cfg.update_rate_hz) if cfg.update_rate_hz > 0 else 0
         self._next_update_ns = dict.fromkeys(self.config.measure, -(2**62))
         self.measured_counters = {site: MeasuredCounters() for site in self.config.measure}
-        # Queues: floor rows (stamp, status, inputs) and conditioned measurements (stamp, site, y).
+        # Queues: floor rows (stamp, status, inputs and the open loop's patient outputs) and
+        # conditioned measurements (stamp, site, y).
         self._fl: deque[tuple[int, int, np.ndarray]] = deque()
         self._ms: list[tuple[int, int, np.ndarray]] = []
         self._ms_sorted = True
@@ -434,7 +488,9 @@ class Estimator:
         how many estimate rows are ready (:meth:`take`)."""
         stamps = np.asarray(stamp_ns, dtype=np.int64).reshape(-1)
         codes = np.asarray(status).reshape(-1)
-        w = np.asarray(rows, dtype=np.float64).reshape(-1, N_COLS)[:, COL_W]
+        r = np.asarray(rows, dtype=np.float64).reshape(-1, N_COLS)
+        # The inputs and, beside them, the open loop's patient outputs (the patient gate).
+        w = np.concatenate([r[:, COL_W], r[:, COL_PATIENT_Y]], axis=1)
         if stamps.shape[0] == 1 and codes.shape[0] == 1 and w.shape[0] == 1:  # the live path: a row per call
             self._push_row(int(stamps[0]), int(codes[0]), w[0])
         else:
@@ -471,7 +527,7 @@ class Estimator:
             last = s0
             fl_t = np.array((s0,), dtype=np.int64)
             fl_s = np.array((c0,), dtype=np.int8)
-            fl_w = w0.reshape(1, 4).astype(np.float64)
+            fl_w = w0.reshape(1, 6)
         else:
             n = 0
             for s, _, _ in fl:
@@ -481,7 +537,7 @@ class Estimator:
             rows = [fl.popleft() for _ in range(n)]
             fl_t = np.array([r[0] for r in rows], dtype=np.int64)
             fl_s = np.array([r[1] for r in rows], dtype=np.int8)
-            fl_w = np.array([r[2] for r in rows], dtype=np.float64).reshape(n, 4)
+            fl_w = np.array([r[2] for r in rows], dtype=np.float64).reshape(n, 6)
             last = int(fl_t[-1])
         if not self._ms_sorted:
             self._ms.sort(key=lambda m: m[0])
@@ -501,10 +557,27 @@ class Estimator:
         est = np.zeros((n, N_EST_COLS))
         nis = np.full(m_use, np.nan)
         a, b, c = self._tab
+        fl_open = fl_w[:, 4:]
+        fl_w = np.ascontiguousarray(fl_w[:, :4])
         used = run(fl_t, fl_s, fl_w, ms_t, ms_site, ms_y, self._p, self._q_rate, self._prior_var, self._r_var,
                    self._init_sd, self._ln_prior, self._estimated, self._exc_threshold, self.integrator.dt_s,
-                   a, b, c, self._es, self._exc, self._z, self._cov, self._w, est, nis)
+                   a, b, c, self._es, self._exc, self._z, self._cov, self._w, self._mon, est, nis)
         del self._ms[:used]
+        if self._gate_idx.size:
+            ok = np.all(est[:, COL_PARAM_RATIO][:, self._gate_idx] < self._gate_ratio, axis=1)
+            est[:, COL_PATIENT_FROM_FILTER] = ok
+            if not ok.all():
+                est[~ok, COL_PATIENT_Y] = fl_open[~ok]
+            self.patient_from_filter = bool(ok[-1])
+        else:
+            est[:, COL_PATIENT_FROM_FILTER] = 1.0
+        self._excited = bool(est[-1, COL_EXCITED])
+        if self._first_ns < 0:
+            self._first_ns = int(fl_t[0])
+        if not self._snaps or last - self._snaps[-1][0] >= BLIND_SNAPSHOT_NS:
+            self._snaps.append((last, self._es.copy()))
+            while len(self._snaps) > 2 and self._snaps[1][0] <= last - BLIND_WINDOW_NS:
+                self._snaps.popleft()
         self._out.append(est)
         self._out_t.append(fl_t)
         self._ready += n
@@ -552,8 +625,80 @@ class Estimator:
         """Measurements applied, gated out as outliers, dropped as late, and not used because the
         model (re)started at or after them."""
         return {"updates": int(self._es[ES_UPDATES]), "gated": int(self._es[ES_GATED]), "late": int(self._es[ES_LATE]),
-                "at_restart": int(self._es[ES_AT_RESTART]),
+                "at_restart": int(self._es[ES_AT_RESTART]), "numerical_restarts": int(self._es[ES_RESTARTS]),
                 "waiting_floor_rows": len(self._fl), "waiting_measurements": len(self._ms)}
+
+    def roll_rate_correlation(self, site: str) -> float:
+        """Correlation of the measured and the predicted roll rate at ``site`` over the last
+        seconds (NaN before any update): near +1 when the IMU is mounted as configured, near -1
+        when it reads the roll reversed (mounted 180 deg off in yaw)."""
+        m = self._mon[self._sites[site]]
+        den = math.sqrt(m[MON_PP] * m[MON_YY])
+        return float(m[MON_YP] / den) if den > 0 else math.nan
+
+    def blind(self) -> list[BlindReason]:
+        """Why the filter cannot see through a measured IMU now, per site (empty: it sees).
+
+        Compared over the last :data:`BLIND_WINDOW_S` of floor time: an IMU silent (no accepted
+        sample for that long, whatever the floor does); and, while the floor excites the model,
+        its samples gated out as outliers, read reversed (the orientation monitor), late (its
+        stamps behind the floor's by more than ``max_delay_s``), or too few to use (below
+        :data:`MIN_UPDATE_RATE_HZ`). The numerical restarts in the window are a reason too.
+        """
+        if self._first_ns < 0 or not self._snaps:
+            return []
+        now = self._last_ns
+        old_t, old_es = self._snaps[0]
+        span_s = (now - old_t) * 1e-9
+        out: list[BlindReason] = []
+        restarts = int(self._es[ES_RESTARTS] - old_es[ES_RESTARTS])
+        if restarts:
+            out.append(BlindReason("", "numerical_restart",
+                                   f"{restarts} numerical restarts in the last {span_s:.1f} s (the covariance lost "
+                                   "positive definiteness; the states restarted at equilibrium)"))
+        if (now - self._first_ns) < BLIND_WINDOW_NS:
+            return out
+        for site in self.config.measure:
+            base = ES_SITE + ES_SITE_SIZE * self._sites[site]
+            name = f"{site} IMU"
+            d = self._es[base:base + ES_SITE_SIZE] - old_es[base:base + ES_SITE_SIZE]
+            upd, gated, late = int(d[ES_S_UPDATES]), int(d[ES_S_GATED]), int(d[ES_S_LATE])
+            seen = upd + gated + late
+            if seen == 0:  # nothing of this IMU reached the filter in the window
+                reached = int(self._es[base + ES_S_LAST_NS])
+                silent_s = (now - reached if reached > 0 else now - self._first_ns) * 1e-9
+                ahead_s = (self._site_last_ns[site] - now) * 1e-9
+                rejected = {k: v for k, v in self.measured_counters[site].by_status.items() if v and k != "accepted"}
+                why = f" (rejected: {', '.join(f'{k} {v}' for k, v in rejected.items())})" if rejected else ""
+                if ahead_s > BLIND_WINDOW_S:
+                    out.append(BlindReason(site, "ahead", f"the {name}'s stamps run {ahead_s:.1f} s ahead of the "
+                                           "floor's: its samples wait for a floor time that has not come; set "
+                                           "estimation.stamp_offset_s"))
+                else:
+                    out.append(BlindReason(site, "silent", f"no usable sample from the {name} for {silent_s:.1f} s"
+                                           f"{why}: the estimates are the model's without it"))
+                continue
+            if not self._excited:
+                continue
+            rho = self.roll_rate_correlation(site)
+            if rho < REVERSED_CORRELATION:
+                out.append(BlindReason(site, "reversed",
+                                       f"the {name} reads the roll rate reversed (correlation {rho:+.2f} with the "
+                                       f"model's): mounted 180 deg off in yaw? set estimation.{site}_imu.mount_*"))
+            if gated and gated >= upd:
+                out.append(BlindReason(site, "gated", f"{gated} of {upd + gated} {name} updates in the last "
+                                       f"{span_s:.1f} s gated out as outliers: it disagrees with the model far "
+                                       "beyond its noise (mounting, frame, units?)"))
+            if late and late >= upd:
+                out.append(BlindReason(site, "late", f"{late} of {seen} {name} samples in the last {span_s:.1f} s "
+                                       "came after the filter had passed their stamps: its stamps are behind the "
+                                       f"floor's by more than estimation.max_delay_s ({self.config.max_delay_s:g} s); "
+                                       "set estimation.stamp_offset_s"))
+            rate = seen / span_s if span_s > 0 else 0.0
+            if rate < MIN_UPDATE_RATE_HZ and not late:
+                out.append(BlindReason(site, "rate", f"the {name} gives {rate:.1f} usable samples/s, below the "
+                                       f"{MIN_UPDATE_RATE_HZ:g} the model's modes need"))
+        return out
 
     def parameters(self) -> list[ParameterEstimate]:
         """The current estimates with standard deviations, and whether each is resolved."""
@@ -601,6 +746,23 @@ def fit_track(stamp_ns: np.ndarray, est: np.ndarray, config: EstimatorConfig) ->
     return per, upper
 
 
-__all__ = ["COL_DOF", "COL_EXCITED", "COL_NIS", "COL_PARAM", "COL_PARAM_RATIO", "COL_PARAM_SD", "MEAS_NAMES",
-           "N_EST_COLS", "PARAM_NAMES", "SITES", "STATE_NAMES", "Estimator", "EstimatorConfig", "FitStatus",
-           "ParameterEstimate", "fit_track"]
+__all__ = [
+    "COL_DOF",
+    "COL_EXCITED",
+    "COL_NIS",
+    "COL_PARAM",
+    "COL_PARAM_RATIO",
+    "COL_PARAM_SD",
+    "COL_PATIENT_FROM_FILTER",
+    "MEAS_NAMES",
+    "N_EST_COLS",
+    "PARAM_NAMES",
+    "SITES",
+    "STATE_NAMES",
+    "BlindReason",
+    "Estimator",
+    "EstimatorConfig",
+    "FitStatus",
+    "ParameterEstimate",
+    "fit_track",
+]

@@ -55,16 +55,34 @@ COL_PARAM_RATIO = slice(N_COLS + 2 * N_PARAM, N_COLS + 3 * N_PARAM)  # posterior
 COL_NIS = N_COLS + 3 * N_PARAM  # sum of the NIS of the updates in this floor interval
 COL_DOF = COL_NIS + 1  # their degrees of freedom (measurement components)
 COL_EXCITED = COL_DOF + 1  # 1 when the floor excites the model above its IMU's noise (parameters learn)
-N_EST_COLS = COL_EXCITED + 1
+#: 1 when the row's patient outputs are the filter's, 0 when they are the open loop's (the
+#: pipeline's at the priors) because the mattress is not resolved yet (Estimator.patient_gate).
+COL_PATIENT_FROM_FILTER = COL_EXCITED + 1
+N_EST_COLS = COL_PATIENT_FROM_FILTER + 1
+#: The patient's outputs (lateral, vertical; model.OUTPUT_NAMES, SAE) in a row.
+COL_PATIENT_Y = slice(12, 14)
 
 # Excitation: running mean squares of the floor inputs [zdd, thetad] and their thresholds.
 EX_ZDD, EX_THETAD = 0, 1
 #: Time constant of the running mean squares [s].
 EXCITATION_TAU_S = 1.0
 
-# Kernel integer state.
-ES_STARTED, ES_LAST_NS, ES_LATE, ES_UPDATES, ES_GATED, ES_AT_RESTART = range(6)
-ES_SIZE = 6
+# Kernel integer state: totals, then per measured site (SITES order) its updates, gated and late
+# measurements and the stamp of its last measurement reached by the filter.
+ES_STARTED, ES_LAST_NS, ES_LATE, ES_UPDATES, ES_GATED, ES_AT_RESTART, ES_RESTARTS = range(7)
+ES_SITE = 7
+ES_S_UPDATES, ES_S_GATED, ES_S_LATE, ES_S_LAST_NS = range(4)
+ES_SITE_SIZE = 4
+ES_SIZE = ES_SITE + 2 * ES_SITE_SIZE
+
+# Orientation monitor, per site: decayed sums of the measured and the predicted roll rate's
+# product and squares (before the update). A measured IMU mounted reversed (180 deg in yaw, or
+# its x axis backwards) reads the roll rate with the opposite sign: the correlation goes to -1
+# whatever the parameters, so it says "mounted wrong" where the gate only says "outlier".
+MON_YP, MON_PP, MON_YY = range(3)
+MON_SIZE = 3
+#: Time constant of the orientation monitor's sums [s].
+MONITOR_TAU_S = 2.0
 
 #: Mahalanobis gate: an update whose NIS exceeds this multiple of its dimension's chi-square
 #: 1e-6 tail is an outlier (a knock on the incubator), not information, and is skipped (counted).
@@ -231,15 +249,15 @@ def _update(  # pragma: no cover - compiled
     z: np.ndarray, cov: np.ndarray, w: np.ndarray, y_meas: np.ndarray, r_var: np.ndarray, site: int,
     p_base: np.ndarray, ln_prior: np.ndarray, sd_prior: np.ndarray, estimated: np.ndarray, pts: np.ndarray,
     chol: np.ndarray, ypts: np.ndarray, p: np.ndarray, xm: np.ndarray, yout: np.ndarray, s_cov: np.ndarray, s_inv: np.ndarray,
-    pxy: np.ndarray, gain: np.ndarray,
+    pxy: np.ndarray, gain: np.ndarray, y_mean: np.ndarray,
 ) -> float:
-    """Cubature measurement update; returns the NIS, -1 when gated out, NaN when not possible."""
+    """Cubature measurement update; returns the NIS, -1 when gated out, NaN when not possible
+    (``y_mean``: the predicted measurement, written when the NIS is not NaN)."""
     if not _sigma_points(z, cov, pts, chol):
         return math.nan
     m = pts.shape[0]
     for i in range(m):
         _measure(pts[i], w, p_base, site, p, xm, yout, ypts[i])
-    y_mean = np.zeros(N_Y)
     _mean_cov(ypts, y_mean, s_cov)
     for j in range(N_Y):
         s_cov[j, j] += r_var[j]
@@ -340,13 +358,25 @@ def _restart(z: np.ndarray, cov: np.ndarray, w: np.ndarray, p_base: np.ndarray, 
 
 
 @njit(cache=True)
+def _repair(cov: np.ndarray, prior_var: np.ndarray, estimated: np.ndarray) -> None:  # pragma: no cover - compiled
+    """After a numerical failure: the parameters' block to its diagonal, each within 0..prior
+    (a held parameter's to zero), so the restarted covariance is positive definite again."""
+    for a in range(N_PARAM):
+        for b in range(N_PARAM):
+            if a != b:
+                cov[6 + a, 6 + b] = 0.0
+        v = cov[6 + a, 6 + a]
+        cov[6 + a, 6 + a] = min(v, prior_var[a]) if estimated[a] and v > 0.0 else (prior_var[a] if estimated[a] else 0.0)
+
+
+@njit(cache=True)
 def run(  # pragma: no cover - compiled
     fl_t: np.ndarray, fl_status: np.ndarray, fl_w: np.ndarray,
     ms_t: np.ndarray, ms_site: np.ndarray, ms_y: np.ndarray,
     p_base: np.ndarray, q_rate: np.ndarray, prior_var: np.ndarray, r_var: np.ndarray, init_sd: np.ndarray,
     ln_prior: np.ndarray, estimated: np.ndarray, exc_threshold: np.ndarray, dt_s: float, tab_a: np.ndarray,
     tab_b: np.ndarray, tab_c: np.ndarray, es: np.ndarray, exc: np.ndarray, z: np.ndarray, cov: np.ndarray,
-    w_prev: np.ndarray, est: np.ndarray, nis_out: np.ndarray,
+    w_prev: np.ndarray, mon: np.ndarray, est: np.ndarray, nis_out: np.ndarray,
 ) -> int:
     """Filter the floor rows ``fl_*`` (the pipeline's answered rows, in order) with the measurements
     ``ms_*`` (aligned stamps, in order). A measurement at or before a floor row's stamp is applied
@@ -354,7 +384,10 @@ def run(  # pragma: no cover - compiled
     Writes one estimate row per floor row into ``est`` and each measurement's NIS (NaN: not
     applied, -1: gated) into ``nis_out``; returns how many measurements were consumed. ``exc``
     holds the running mean squares of the floor heave and roll rate; while neither exceeds its
-    ``exc_threshold`` the parameters are held (consider parameters for that interval).
+    ``exc_threshold`` the parameters are held (consider parameters for that interval). ``mon``
+    (sites x MON_SIZE) holds the orientation monitor's sums. A covariance that stops being
+    positive definite (a failed Cholesky factor) restarts the dynamic states at the current
+    parameters' equilibrium, counted in ``es[ES_RESTARTS]``.
     """
     learn = np.zeros(N_PARAM, dtype=np.bool_)
     n_pts = 2 * N_X
@@ -375,6 +408,7 @@ def run(  # pragma: no cover - compiled
     ws = np.zeros(6)
     w1 = np.zeros(6)
     wm = np.zeros(6)
+    y_mean = np.zeros(N_Y)
     j = 0
     m_total = ms_t.shape[0]
     for i in range(fl_t.shape[0]):
@@ -404,36 +438,55 @@ def run(  # pragma: no cover - compiled
             interval = (fl_t[i] - es[ES_LAST_NS]) * 1e-9
             f_done = 0.0
             while j < m_total and ms_t[j] <= fl_t[i]:
+                site = ms_site[j]
+                base = ES_SITE + ES_SITE_SIZE * site
                 if ms_t[j] < es[ES_LAST_NS]:
                     nis_out[j] = math.nan
                     es[ES_LATE] += 1
+                    es[base + ES_S_LATE] += 1
                     j += 1
                     continue
                 f_m = (ms_t[j] - es[ES_LAST_NS]) * 1e-9 / interval
                 ok = _predict(z, cov, w_prev, w1, interval, f_done, f_m, dt_s, p_base, tab_a, tab_b, tab_c, q_rate,
                               prior_var, pts, chol, p, xm, k, xs, ws)
                 if not ok:
+                    es[ES_RESTARTS] += 1
                     _restart(z, cov, w1, p_base, init_sd, p, xm)
+                    _repair(cov, prior_var, estimated)
                 f_done = f_m
                 for c in range(6):
                     wm[c] = w_prev[c] + f_m * (w1[c] - w_prev[c])
-                site = ms_site[j]
                 for c in range(N_Y):
                     y3[c] = ms_y[j, c]
                 nis = _update(z, cov, wm, y3, r_var[site], site, p_base, ln_prior, sd_prior, learn, pts, chol,
-                              ypts, p, xm, y8, s_cov, s_inv, pxy, gain)
+                              ypts, p, xm, y8, s_cov, s_inv, pxy, gain, y_mean)
                 nis_out[j] = nis
                 if nis >= 0.0:
                     nis_sum += nis
                     dof += N_Y
                     es[ES_UPDATES] += 1
+                    es[base + ES_S_UPDATES] += 1
                 elif nis == -1.0:
                     es[ES_GATED] += 1
+                    es[base + ES_S_GATED] += 1
+                else:  # NaN: the covariance is no longer positive definite
+                    es[ES_RESTARTS] += 1
+                    _restart(z, cov, wm, p_base, init_sd, p, xm)
+                    _repair(cov, prior_var, estimated)
+                if nis == nis:  # the predicted measurement exists: the orientation monitor
+                    last = es[base + ES_S_LAST_NS]
+                    decay = math.exp(-(ms_t[j] - last) * 1e-9 / MONITOR_TAU_S) if last > 0 else 0.0
+                    mon[site, MON_YP] = decay * mon[site, MON_YP] + y3[2] * y_mean[2]
+                    mon[site, MON_PP] = decay * mon[site, MON_PP] + y_mean[2] * y_mean[2]
+                    mon[site, MON_YY] = decay * mon[site, MON_YY] + y3[2] * y3[2]
+                    es[base + ES_S_LAST_NS] = ms_t[j]
                 j += 1
             ok = _predict(z, cov, w_prev, w1, interval, f_done, 1.0, dt_s, p_base, tab_a, tab_b, tab_c, q_rate,
                           prior_var, pts, chol, p, xm, k, xs, ws)
             if not ok:
+                es[ES_RESTARTS] += 1
                 _restart(z, cov, w1, p_base, init_sd, p, xm)
+                _repair(cov, prior_var, estimated)
         es[ES_LAST_NS] = fl_t[i]
         for c in range(6):
             w_prev[c] = w1[c]

@@ -365,8 +365,11 @@ def estimate_parameter_names(param_names: Sequence[str]) -> list[str]:
     """``estimate/parameters`` names, in order: per parameter (units in its name) the value, its
     standard deviation, ``.resolved`` (1/0) and ``.variance_ratio`` (posterior / prior, of its
     log); then the fit diagnostic: NIS per degree of freedom over the window, its upper and
-    lower chi-square bounds, the degrees of freedom, and ``fit.ok`` (1/0)."""
+    lower chi-square bounds, the degrees of freedom, and ``fit.ok`` (1/0); ``patient.from_filter``
+    (1: ``estimate/patient/accel`` is the filter's, 0: the open loop's until the mattress is
+    resolved) and ``numerical_restarts`` (since the start)."""
     names: list[str] = []
     for p in param_names:
         names += [p, f"{p}.sd", f"{p}.resolved", f"{p}.variance_ratio"]
-    return [*names, "fit.nis_per_dof", "fit.upper_per_dof", "fit.lower_per_dof", "fit.dof", "fit.ok"]
+    return [*names, "fit.nis_per_dof", "fit.upper_per_dof", "fit.lower_per_dof", "fit.dof", "fit.ok",
+            "patient.from_filter", "numerical_restarts"]

@@ -22,15 +22,33 @@ from typing import Any
 import numpy as np
 
 from ..core.estimator import Estimator, EstimatorConfig, fit_track
-from ..core.estimator_kernel import COL_DOF, COL_EXCITED, COL_NIS, COL_PARAM, COL_PARAM_SD, N_PARAM, PARAM_NAMES
+from ..core.estimator_kernel import (
+    COL_DOF,
+    COL_EXCITED,
+    COL_NIS,
+    COL_PARAM,
+    COL_PARAM_RATIO,
+    COL_PARAM_SD,
+    COL_PATIENT_FROM_FILTER,
+    N_EST_COLS,
+    N_PARAM,
+    PARAM_NAMES,
+)
 from ..core.pipeline import N_COLS, Predictions
-from ..io import topics
+from ..io import cdr, topics
 from ..io.cdr import ImuBatch
 from .estimation_settings import EstimationSettings
+from .estimation_status import EstimationStatus, parameter_values, status
 from .settings import Settings
 
 #: The estimate topics as absolute names in predictions.mcap.
 ESTIMATE_TOPICS = {f"/{t}": topics.ACCEL_TYPE for t in (topics.ESTIMATE_NPTS_ACCEL, topics.ESTIMATE_PATIENT_ACCEL)}
+#: The low-rate topics, written once per STATUS_PERIOD_NS of floor time as the node's 1 Hz timer.
+PARAMETERS_TOPIC = "/" + topics.ESTIMATE_PARAMETERS
+STATUS_TOPICS = {PARAMETERS_TOPIC: topics.METRICS_TYPE, topics.DIAGNOSTICS: topics.DIAGNOSTICS_TYPE}
+STATUS_PERIOD_NS = 1_000_000_000
+#: summary.json keeps at most this many warning episodes (the rest are counted).
+MAX_WARNINGS = 200
 #: summary.json's interval: the estimate +- this many standard deviations (95 %, normal).
 INTERVAL_Z = 1.96
 #: Points kept of each track for estimation.png (between this and twice it).
@@ -66,6 +84,10 @@ class EstimateTracks:
     t_first_ns: int | None = None
     warned_rows: int = 0
     first_warn_ns: int | None = None
+    #: Per parameter, the stamp from which it has been resolved without a break (None: not now).
+    resolved_since_ns: list[int | None] = field(default_factory=lambda: [None] * N_PARAM)
+    #: The stamp from which the patient estimate has been the filter's without a break.
+    patient_since_ns: int | None = None
     # The estimated patient vertical acceleration's count, mean and sum of squared deviations
     # (Chan et al.'s pairwise update), for its r.m.s. with the mean removed.
     _n: int = 0
@@ -82,6 +104,11 @@ class EstimateTracks:
         if warned.any() and self.first_warn_ns is None:
             self.first_warn_ns = int(t[np.argmax(warned)])
         self.warned_rows += int(np.count_nonzero(warned))
+        resolved = (rows[:, COL_PARAM_RATIO] < self.config.resolved_variance_ratio) & np.array(
+            [n in self.config.estimate for n in PARAM_NAMES])
+        for i in range(N_PARAM):
+            self.resolved_since_ns[i] = _since(t, resolved[:, i], self.resolved_since_ns[i])
+        self.patient_since_ns = _since(t, rows[:, COL_PATIENT_FROM_FILTER] > 0.5, self.patient_since_ns)
         x = np.asarray(patient_vertical_m_s2, dtype=np.float64)
         n_b, mean_b = x.size, float(np.mean(x))
         m2_b = float(np.sum((x - mean_b) ** 2))
@@ -159,10 +186,51 @@ class EstimateTracks:
         return math.sqrt(self._m2 / self._n) if self._n else None
 
 
+def _since(t: np.ndarray, flag: np.ndarray, since: int | None) -> int | None:
+    """The stamp from which ``flag`` has held without a break, carried over a new piece."""
+    if not flag[-1]:
+        return None
+    off = np.flatnonzero(~flag)
+    if off.size:
+        return int(t[off[-1] + 1])
+    return since if since is not None else int(t[0])
+
+
+@dataclass
+class WarningLog:
+    """The status's warnings as episodes (code, site, start and end in s of the record, first
+    message), as the 1 Hz statuses show them; at most :data:`MAX_WARNINGS` kept."""
+
+    t0_ns: int | None = None
+    episodes: list[dict[str, Any]] = field(default_factory=list)
+    dropped: int = 0
+    _open: dict[tuple[str, str], dict[str, Any]] = field(default_factory=dict)
+
+    def add(self, stamp_ns: int, st: EstimationStatus) -> None:
+        if self.t0_ns is None:
+            self.t0_ns = stamp_ns
+        t_s = (stamp_ns - self.t0_ns) * 1e-9
+        now = {(code, site): msg for code, site, msg in st.warnings}
+        for key in list(self._open):
+            if key not in now:
+                del self._open[key]
+        for key, msg in now.items():
+            ep = self._open.get(key)
+            if ep is None:
+                ep = {"code": key[0], "site": key[1], "start_s": t_s, "end_s": t_s, "message": msg}
+                if len(self.episodes) < MAX_WARNINGS:
+                    self.episodes.append(ep)
+                else:
+                    self.dropped += 1
+                self._open[key] = ep
+            ep["end_s"] = t_s
+
+
 @dataclass(frozen=True)
 class EstimationResult:
     tracks: EstimateTracks
     estimator: Estimator
+    warnings: WarningLog = field(default_factory=WarningLog)
 
     def summary(self) -> dict[str, Any]:
         """``summary.json``'s ``estimation``: final parameters, 95 % intervals, resolution, fit."""
@@ -170,9 +238,12 @@ class EstimationResult:
         fit = est.fit()
         tr = self.tracks
         params = {}
-        for p in est.parameters():
+        t0 = tr.t_first_ns
+        for i, p in enumerate(est.parameters()):
+            since = tr.resolved_since_ns[i]
             params[p.name] = {**p.as_dict(), "interval_95": [p.value * math.exp(-INTERVAL_Z * p.sd / p.value),
-                                                             p.value * math.exp(INTERVAL_Z * p.sd / p.value)]}
+                                                             p.value * math.exp(INTERVAL_Z * p.sd / p.value)],
+                              "converged_s": None if since is None or t0 is None else (since - t0) * 1e-9}
         first_warn = None
         if tr.first_warn_ns is not None and tr.t_first_ns is not None:
             first_warn = (tr.first_warn_ns - tr.t_first_ns) * 1e-9
@@ -189,6 +260,12 @@ class EstimationResult:
             "measured_rejected": {site: {k: v for k, v in c.by_status.items() if v and k != "accepted"}
                                   for site, c in est.measured_counters.items()},
             "patient_vertical_rms_m_s2": tr.patient_vertical_rms_m_s2,
+            "patient_from_filter_s": (None if tr.patient_since_ns is None or t0 is None
+                                      else (tr.patient_since_ns - t0) * 1e-9),
+            "patient_source": "filter" if est.patient_from_filter else "open loop",
+            "numerical_restarts": est.counts["numerical_restarts"],
+            "warnings": self.warnings.episodes,
+            "warnings_dropped": self.warnings.dropped,
         }
 
     def columns(self) -> dict[str, float | bool]:
@@ -221,9 +298,15 @@ class OfflineEstimation:
         self._sink = sink
         self._frames = (npts_frame, patient_frame)
         if sink is not None:
-            for topic, msgtype in ESTIMATE_TOPICS.items():
+            for topic, msgtype in {**ESTIMATE_TOPICS, **STATUS_TOPICS}.items():
                 sink.add_topic(topic, msgtype)
         self.written = 0
+        self.warnings = WarningLog()
+        self._next_status_ns: int | None = None
+        self._last_est_ns = -1
+        self._param_names = topics.estimate_parameter_names(PARAM_NAMES)
+        #: The node's name in the /diagnostics entries written (``<name>: estimation``).
+        self.node_name = "npts_roll"
         self._offset_ns = round(cfg.stamp_offset_s * 1e9)
         self._pending: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
         self._sources: dict[str, Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
@@ -266,17 +349,55 @@ class OfflineEstimation:
                 pending.pop(0)
 
     def push_predictions(self, pred: Predictions) -> int:
-        """One piece of the pipeline's predictions; returns the estimate messages written."""
-        if len(pred):
-            self._pull(int(np.max(pred.stamp_ns)) + PULL_AHEAD_NS)
-        self.estimator.push_floor(pred.stamp_ns, pred.status, pred.raw)
-        return self._collect()
+        """One piece of the pipeline's predictions; returns the estimate messages written.
+
+        The piece runs through the filter in slices cut at each whole :data:`STATUS_PERIOD_NS` of
+        floor time, and after each the parameters and the status are taken, as the node's 1 Hz
+        timer takes them from the filter where it stands."""
+        if not len(pred):
+            return 0
+        self._pull(int(np.max(pred.stamp_ns)) + PULL_AHEAD_NS)
+        t = pred.stamp_ns
+        if self._next_status_ns is None:
+            self._next_status_ns = int(t[0]) + STATUS_PERIOD_NS
+        n = 0
+        start = 0
+        while start < t.size:
+            cut = int(np.searchsorted(t, self._next_status_ns, side="right"))
+            cut = max(cut, start)
+            if cut > start:
+                self.estimator.push_floor(t[start:cut], pred.status[start:cut], pred.raw[start:cut])
+                n += self._collect()
+                start = cut
+            if start < t.size or (cut == t.size and int(t[-1]) >= self._next_status_ns):
+                n += self._status()
+        return n
+
+    def _status(self) -> int:
+        """The parameters and the status now (stamped with the last estimate row), next period armed."""
+        assert self._next_status_ns is not None
+        while self._next_status_ns <= max(self._last_est_ns, self._next_status_ns - 1):
+            self._next_status_ns += STATUS_PERIOD_NS
+        if self._last_est_ns < 0:
+            return 0
+        stamp = self._last_est_ns
+        st = status(self.estimator)
+        self.warnings.add(stamp, st)
+        if self._sink is None:
+            return 0
+        self._sink.write_raw(PARAMETERS_TOPIC, stamp, parameters_message(
+            stamp, self._frames[0], self._param_names, parameter_values(self.estimator)))
+        self._sink.write_raw(topics.DIAGNOSTICS, stamp, diagnostics_message(stamp, f"{self.node_name}: "
+                                                                         f"{topics.ESTIMATION_DIAGNOSTIC_SUFFIX}", st))
+        self.written += 2
+        return 2
 
     def _collect(self) -> int:
         t, rows = self.estimator.take()
         if not t.size:
             return 0
         pred = Predictions.from_rows(t, np.zeros(t.size, dtype=np.int8), rows[:, :N_COLS])
+        self._last_est_ns = int(t[-1])
         self.tracks.add(t, rows, pred.patient_vertical_m_s2)
         if self._keep:
             self._t.append(t)
@@ -295,7 +416,9 @@ class OfflineEstimation:
             self._pending[site] = []
         self.estimator.flush()
         self._collect()
-        return EstimationResult(self.tracks, self.estimator)
+        if self._next_status_ns is not None:
+            self._status()  # the state at the end, as the last status
+        return EstimationResult(self.tracks, self.estimator, self.warnings)
 
     @property
     def stamp_ns(self) -> np.ndarray:
@@ -303,7 +426,7 @@ class OfflineEstimation:
 
     @property
     def rows(self) -> np.ndarray:
-        return np.concatenate(self._rows) if self._rows else np.zeros((0, COL_DOF + 2))
+        return np.concatenate(self._rows) if self._rows else np.zeros((0, N_EST_COLS))
 
 
 def measured_topic(settings: Settings, topic: str, present: Iterable[str]) -> str:
@@ -341,6 +464,33 @@ def write_estimates(sink: Any, pred: Predictions, *, npts_frame: str, patient_fr
         pred.stamp_ns, patient_frame, np.column_stack([zeros, pred.patient_lateral_m_s2, pred.patient_vertical_m_s2]),
         np.zeros((n, 3))))
     return 2 * n
+
+
+def _stamp(stamp_ns: int) -> Any:
+    store = cdr.jazzy_typestore()
+    sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+    return store.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
+
+
+def parameters_message(stamp_ns: int, frame_id: str, names: list[str], values: list[float]) -> bytes:
+    """``estimate/parameters`` as the node publishes it (JointState, positions only)."""
+    store = cdr.jazzy_typestore()
+    header = store.types["std_msgs/msg/Header"](stamp=_stamp(stamp_ns), frame_id=frame_id)
+    msg = store.types[topics.METRICS_TYPE](header=header, name=list(names), position=np.asarray(values, dtype=np.float64),
+                                           velocity=np.zeros(0), effort=np.zeros(0))
+    return cdr.encode_message(msg, topics.METRICS_TYPE)
+
+
+def diagnostics_message(stamp_ns: int, name: str, st: EstimationStatus) -> bytes:
+    """``/diagnostics`` with the one estimation status, stamped with the floor time it describes."""
+    store = cdr.jazzy_typestore()
+    kv = store.types["diagnostic_msgs/msg/KeyValue"]
+    entry = store.types["diagnostic_msgs/msg/DiagnosticStatus"](
+        level=st.level, name=name, message=st.message, hardware_id="",
+        values=[kv(key=k, value=v) for k, v in st.values.items()])
+    header = store.types["std_msgs/msg/Header"](stamp=_stamp(stamp_ns), frame_id="")
+    msg = store.types[topics.DIAGNOSTICS_TYPE](header=header, status=[entry])
+    return cdr.encode_message(msg, topics.DIAGNOSTICS_TYPE)
 
 
 def headline(result: EstimationResult) -> str:

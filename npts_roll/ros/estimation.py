@@ -28,6 +28,8 @@ from ..analysis.spectra import WelchConfig
 from ..core.estimator import N_EST_COLS, PARAM_NAMES, Estimator
 from ..core.pipeline import N_COLS
 from ..io import cdr, topics
+from ..jobs.diagnostics import WARN
+from ..jobs.estimation_status import parameter_values, status
 from ..jobs.settings import Settings
 from .imu_path import Taken
 from .transmission import TransmissionPath
@@ -164,17 +166,10 @@ class EstimationPath:
 
     def publish_parameters(self) -> None:
         with self._locked():
-            params = self.estimator.parameters()
-            fit = self.estimator.fit()
+            values = parameter_values(self.estimator)
             stamp = self._last_stamp_ns
         if stamp < 0:
             return
-        values: list[float] = []
-        for p in params:
-            values += [p.value, p.sd, 1.0 if p.resolved else 0.0, p.variance_ratio]
-        dof = float(fit.dof)
-        values += [fit.nis_per_dof if fit.dof else float("nan"), fit.upper / dof if dof else float("nan"),
-                   fit.lower / dof if dof else float("nan"), dof, 1.0 if fit.ok else 0.0]
         msg = JointState()
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
         msg.header.frame_id = self.settings.npts_frame_id
@@ -191,42 +186,21 @@ class EstimationPath:
             self.transmission.publish(msg)
 
     def diagnostic(self, node_name: str) -> DiagnosticStatus:
-        """The fit status: WARN when the model no longer explains the measurements, with the numbers."""
+        """The estimation status (:func:`npts_roll.jobs.estimation_status.status`): WARN, with the
+        reason, when the filter is blind or the model no longer explains the measurements."""
         with self._locked():
-            fit = self.estimator.fit()
-            params = self.estimator.parameters()
-            counts = self.estimator.counts
-            measured = {site: dict(c.by_status) for site, c in self.estimator.measured_counters.items()}
-            received = dict(self.received)
+            received = {s: n for s, n in self.received.items()}
             failed_now = self.failed - self._failed_reported
             self._failed_reported = self.failed
+            st = status(self.estimator, received=received, failed_now=failed_now, last_failure=self.last_failure)
             transmission = self.transmission.diagnostic_values()
-        level = DiagnosticStatus.OK
-        message = fit.message
-        silent = [self.settings.estimation.topics[s] for s, n in received.items() if n == 0]  # type: ignore[union-attr]
-        if not fit.ok:
-            level = DiagnosticStatus.WARN
-        elif silent:
-            level = DiagnosticStatus.WARN
-            message = f"no sample from {', '.join(silent)} yet: the estimates are open-loop predictions"
-        elif failed_now:
-            level = DiagnosticStatus.WARN
-            message = f"{failed_now} measured IMU samples failed in this period (not used): {self.last_failure}"
-        values = {"fit.nis_per_dof": f"{fit.nis_per_dof:.3f}", "fit.dof": str(fit.dof),
-                  "fit.bounds_per_dof": (f"{fit.lower / fit.dof:.3f}..{fit.upper / fit.dof:.3f}" if fit.dof else ""),
-                  "fit.window_s": f"{fit.window_s:g}", **{f"measurements.{k}": str(v) for k, v in counts.items()}}
-        for p in params:
-            state = "resolved" if p.resolved else ("unresolved (held at prior)" if not p.estimated else "unresolved")
-            values[f"parameter.{p.name}"] = (f"{p.value:.6g} +- {p.sd:.3g} ({state}; prior {p.prior:.6g} +- "
-                                             f"{p.prior_sd:.3g}, variance ratio {p.variance_ratio:.3g})")
-        for site, by in measured.items():
-            values[f"{site}_imu.received"] = str(received.get(site, 0))
-            values[f"{site}_imu.rejected"] = " ".join(f"{k} {v}" for k, v in by.items() if v and k != "accepted")
+        values = dict(st.values)
         values.update(transmission)
         values["undecodable"] = str(self.undecodable)
         values["failed"] = f"{failed_now} in this period, {self.failed} in all" + (
             f" (last: {self.last_failure})" if self.failed else "")
-        status = DiagnosticStatus(level=level, name=f"{node_name}: {topics.ESTIMATION_DIAGNOSTIC_SUFFIX}",
-                                  message=message, hardware_id="")
-        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
-        return status
+        level = DiagnosticStatus.WARN if st.level == WARN else DiagnosticStatus.OK
+        out = DiagnosticStatus(level=level, name=f"{node_name}: {topics.ESTIMATION_DIAGNOSTIC_SUFFIX}",
+                               message=st.message, hardware_id="")
+        out.values = [KeyValue(key=k, value=v) for k, v in values.items()]
+        return out

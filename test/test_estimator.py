@@ -270,3 +270,102 @@ def test_updates_at_a_lower_rate_keep_the_estimate_and_every_floor_row(road: Roa
         assert _value(est, name) == pytest.approx(getattr(TRUTH, name), rel=0.05), name
     with pytest.raises(ParameterError, match="update_rate_hz"):
         EstimatorConfig(update_rate_hz=-1.0)
+
+
+# --- blindness: each case against the good record, which must give no reason -----------------
+
+
+def _stream_reasons(rt: RoadTest, npts: Imu, config: EstimatorConfig | None = None, *, chunk_s: float = 0.25,
+                    corrupt_at_s: float | None = None, arrival_ns: np.ndarray | None = None,
+                    ) -> tuple[Estimator, dict[str, float]]:
+    """Floor and NPTS IMU in chunks of ``chunk_s`` of arrival time (the NPTS chunk first, as a
+    second sensor a little ahead; ``arrival_ns``: when each NPTS sample arrives, on the floor's
+    clock, by default its stamp); after each chunk, :meth:`Estimator.blind`. Returns the first
+    time [s of floor time] each reason code appeared."""
+    arrival = npts.stamp_ns if arrival_ns is None else arrival_ns
+    pred = _floor_rows(rt)
+    est = Estimator(config=config or EstimatorConfig(measure=("npts",)))
+    t0 = int(rt.floor.stamp_ns[0])
+    first: dict[str, float] = {}
+    step = round(chunk_s * 1e9)
+    for lo in range(t0, int(rt.floor.stamp_ns[-1]) + 1, step):
+        m = (arrival >= lo) & (arrival < lo + step)
+        if m.any():
+            est.push_measured_batch("npts", npts.stamp_ns[m], npts.acc[m], npts.gyro[m])
+        f = (pred.stamp_ns >= lo) & (pred.stamp_ns < lo + step)
+        est.push_floor(pred.stamp_ns[f], pred.status[f], pred.raw[f])
+        est.take()
+        if corrupt_at_s is not None and lo - t0 >= corrupt_at_s * 1e9:
+            est._cov[:] = np.nan  # a covariance gone bad, as rounding over a long run can leave it
+            corrupt_at_s = None
+        for r in est.blind():
+            first.setdefault(r.code, (lo + step - t0) * 1e-9)
+    return est, first
+
+
+@pytest.fixture(scope="module")
+def good_reasons(road: RoadTest) -> dict[str, float]:
+    return _stream_reasons(road, road.npts)[1]
+
+
+def test_a_good_record_gives_no_blind_reason(good_reasons: dict[str, float]) -> None:
+    assert good_reasons == {}
+
+
+def test_a_silent_imu_is_warned_within_5_s(road: RoadTest) -> None:
+    stop = road.npts.stamp_ns[0] + 5_000_000_000
+    keep = road.npts.stamp_ns < stop
+    _, first = _stream_reasons(road, Imu(road.npts.stamp_ns[keep], road.npts.acc[keep], road.npts.gyro[keep]))
+    assert set(first) == {"silent"}
+    assert 5.0 < first["silent"] <= 10.0
+
+
+def test_an_imu_mounted_180_deg_off_in_yaw_is_warned_within_5_s_as_reversed(road: RoadTest) -> None:
+    # Rz(180 deg): the sensor's x and y read the vehicle's -x and -y (accelerations and rates).
+    flip = np.array([-1.0, -1.0, 1.0])
+    est, first = _stream_reasons(road, Imu(road.npts.stamp_ns, road.npts.acc * flip, road.npts.gyro * flip))
+    assert "reversed" in first and first["reversed"] <= 5.0, first
+    assert est.roll_rate_correlation("npts") < -0.5
+
+
+def test_the_configured_mounting_undoes_the_reversal(road: RoadTest) -> None:
+    import math
+
+    from npts_roll.core.conditioning import ConditioningConfig
+
+    flip = np.array([-1.0, -1.0, 1.0])
+    pred = _floor_rows(road)
+    est = Estimator(config=EstimatorConfig(measure=("npts",)),
+                    conditioning={"npts": ConditioningConfig(mount_yaw_rad=math.pi)})
+    est.push_measured_batch("npts", road.npts.stamp_ns, road.npts.acc * flip, road.npts.gyro * flip)
+    est.push_floor(pred.stamp_ns, pred.status, pred.raw)
+    assert est.blind() == []
+    assert est.roll_rate_correlation("npts") > 0.9
+    assert _value(est, "K_n_per_m") == pytest.approx(TRUTH.K_n_per_m, rel=0.05)
+
+
+def test_stamps_behind_the_floor_are_warned_as_late(road: RoadTest) -> None:
+    n = road.npts  # its clock 1 s behind: each sample arrives with the floor's of its true time
+    _, first = _stream_reasons(road, Imu(n.stamp_ns - 1_000_000_000, n.acc, n.gyro), arrival_ns=n.stamp_ns)
+    assert "late" in first and first["late"] <= 5.0, first
+
+
+def test_stamps_ahead_of_the_floor_are_warned_as_ahead(road: RoadTest) -> None:
+    n = road.npts  # its clock 4 s ahead
+    _, first = _stream_reasons(road, Imu(n.stamp_ns + 4_000_000_000, n.acc, n.gyro), arrival_ns=n.stamp_ns)
+    assert "ahead" in first and first["ahead"] <= 5.0, first
+
+
+def test_an_imu_too_slow_for_the_modes_is_warned_as_rate(road: RoadTest) -> None:
+    n = road.npts
+    _, first = _stream_reasons(road, Imu(n.stamp_ns[::100], n.acc[::100], n.gyro[::100]))  # 10 Hz
+    assert "rate" in first and first["rate"] <= 5.0, first
+    assert "silent" not in first
+
+
+def test_a_numerical_restart_is_counted_warned_and_recovered(road: RoadTest) -> None:
+    est, first = _stream_reasons(road, road.npts, corrupt_at_s=6.0)
+    assert est.counts["numerical_restarts"] >= 1
+    assert 6.0 <= first["numerical_restart"] <= 7.0
+    assert est.blind() == []  # 2 s later the window holds no restart: seen again
+    assert np.all(np.isfinite(est._z)) and _value(est, "K_n_per_m") == pytest.approx(TRUTH.K_n_per_m, rel=0.05)

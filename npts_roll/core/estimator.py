@@ -92,6 +92,7 @@ from .estimator_kernel import (
     COL_PATIENT_Y,
     ES_AT_RESTART,
     ES_GATED,
+    ES_LAST_NS,
     ES_LATE,
     ES_RESTARTS,
     ES_S_GATED,
@@ -554,6 +555,11 @@ class Estimator:
             ms_t = np.array([m[0] for m in ms], dtype=np.int64)
             ms_site = np.array([m[1] for m in ms], dtype=np.int64)
             ms_y = np.array([m[2] for m in ms], dtype=np.float64).reshape(m_use, N_Y)
+        before_ns = int(self._es[ES_LAST_NS]) if self._es[ES_STARTED] else int(fl_t[0])
+        if not self._snaps or before_ns - self._snaps[-1][0] >= BLIND_SNAPSHOT_NS:
+            # The counters as the filter stands before this block: a block longer than the window
+            # (a whole record at once) still has a start to compare with.
+            self._snaps.append((before_ns, self._es.copy()))
         est = np.zeros((n, N_EST_COLS))
         nis = np.full(m_use, np.nan)
         a, b, c = self._tab

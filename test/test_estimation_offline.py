@@ -237,3 +237,104 @@ def test_tracks_are_the_rows_decimated_and_the_fit_bins_keep_their_largest_value
     summary = result.summary()
     warned = np.isfinite(per) & (per > fit_track(est.stamp_ns, est.rows, est.estimator.config)[1])
     assert summary["fit"]["warn_fraction"] == pytest.approx(float(np.mean(warned)))
+
+
+def _mcap_messages(path: Path, topic: str, msgtype: str) -> list[tuple[int, object]]:
+    """(log time, decoded message) of ``topic``, read with the MCAP format's own reader (not rosbags)."""
+    from mcap.reader import make_reader
+
+    from npts_roll.io.cdr import decode_message
+
+    out = []
+    with path.open("rb") as fh:
+        for schema, _channel, message in make_reader(fh).iter_messages(topics=[topic]):
+            assert schema is not None and schema.name == msgtype
+            out.append((message.log_time, decode_message(message.data, msgtype)))
+    return out
+
+
+def _stamp_ns(msg: object) -> int:
+    h = msg.header  # type: ignore[attr-defined]
+    return int(h.stamp.sec) * 1_000_000_000 + int(h.stamp.nanosec)
+
+
+def test_offline_parameters_and_status_read_back_with_the_mcap_library(bag: Path, tmp_path: Path) -> None:
+    """NPTS IMU only, the default settings: every estimate/parameters message holds the filter's
+    numbers at its own stamp (the whole-record path's row there), once a second; /diagnostics
+    says the same at the same stamps; summary.json's convergence times are the rows'."""
+    from npts_roll.core.estimator import COL_PARAM, COL_PARAM_RATIO, COL_PARAM_SD, COL_PATIENT_FROM_FILTER, PARAM_NAMES
+    from npts_roll.io import topics as topic_names
+    from npts_roll.jobs import estimation_offline
+    from npts_roll.jobs.settings import load_settings
+
+    params = tmp_path / "estimate.yaml"
+    params.write_text("estimation.measure: npts/imu\n")
+    out = tmp_path / "out"
+    r = _cli("replay", str(bag), "--offline", "--topic", "/floor/imu", "--params", str(params), "--out", str(out),
+             "--no-plot")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    settings = load_settings(params)
+    with open_bag(bag) as source:
+        floor = read_imu(source, "/floor/imu").imu
+        bodies = {"/npts/imu": read_imu(source, "/npts/imu").imu}
+    _, pred = settings.make_pipeline().push_batch(floor.stamp_ns, floor.linear_acceleration, floor.angular_velocity)
+    whole = estimation_offline.run(settings, bodies, pred)
+    t, rows = whole.stamp_ns, whole.rows
+
+    mcap = out / "predictions.mcap"
+    msgs = _mcap_messages(mcap, "/estimate/parameters", "sensor_msgs/msg/JointState")
+    diags = _mcap_messages(mcap, "/diagnostics", "diagnostic_msgs/msg/DiagnosticArray")
+    assert len(msgs) == len(diags) == 8  # at 1..7 s of floor time and at the end of the 8 s record
+    names = topic_names.estimate_parameter_names(PARAM_NAMES)
+    for (log_ns, m), (dlog_ns, d) in zip(msgs, diags, strict=True):
+        stamp = _stamp_ns(m)
+        assert log_ns == stamp == dlog_ns == _stamp_ns(d)
+        i = int(np.searchsorted(t, stamp))
+        assert t[i] == stamp
+        v = dict(zip(m.name, m.position, strict=True))  # type: ignore[attr-defined]
+        assert list(m.name) == names  # type: ignore[attr-defined]
+        for j, name in enumerate(PARAM_NAMES):
+            assert v[name] == pytest.approx(rows[i, COL_PARAM][j], rel=1e-12), (stamp, name)
+            assert v[f"{name}.sd"] == pytest.approx(rows[i, COL_PARAM_SD][j], rel=1e-12), (stamp, name)
+            assert v[f"{name}.resolved"] == float(rows[i, COL_PARAM_RATIO][j] < 0.025)
+        assert v["patient.from_filter"] == rows[i, COL_PATIENT_FROM_FILTER]
+        (entry,) = d.status  # type: ignore[attr-defined]
+        assert entry.name == "npts_roll: estimation"
+        kv = {x.key: x.value for x in entry.values}
+        assert kv["measurements.numerical_restarts"] == "0"
+        # A good record: never blind; the fit warns only while 30 %-off priors converge (2 s).
+        assert kv["blind"] == "", entry.message
+        assert entry.level == 0 or (stamp - t[0] <= 2_000_000_000 and "no longer explains" in entry.message), entry.message
+        assert (kv["patient.source"] == "filter") == bool(rows[i, COL_PATIENT_FROM_FILTER])
+    ts = (np.array([_stamp_ns(m) for _, m in msgs]) - t[0]) * 1e-9
+    np.testing.assert_allclose(np.diff(ts[:-1]), 1.0, atol=0.0021)  # a floor sample is 2 ms at 500 Hz
+    # K converged (resolved without a break to the end) at the rows' time of it.
+    est = summary["estimation"]
+    resolved_k = rows[:, COL_PARAM_RATIO][:, 0] < 0.025
+    since = int(np.flatnonzero(~resolved_k)[-1]) + 1 if (~resolved_k).any() else 0
+    assert est["parameters"]["K_n_per_m"]["converged_s"] == pytest.approx((t[since] - t[0]) * 1e-9, abs=1e-9)
+    assert est["numerical_restarts"] == 0
+    assert [(w["code"], w["start_s"]) for w in est["warnings"]] in ([], [("fit", 1.0)])
+    assert all(w["end_s"] <= 2.0 for w in est["warnings"])
+    assert est["parameters"]["K_n_per_m"]["value"] == pytest.approx(TRUTH.K_n_per_m, rel=0.05)
+
+
+def test_offline_status_warns_of_a_reversed_mounting_with_its_time(bag: Path, tmp_path: Path) -> None:
+    """The NPTS IMU configured 180 deg off in yaw (as if mounted so): the stamped /diagnostics in
+    predictions.mcap WARN within 5 s with the reason, and summary.json keeps the episode."""
+    params = tmp_path / "estimate.yaml"
+    params.write_text("estimation.measure: npts/imu\nestimation.npts_imu.mount_yaw_rad: 3.141592653589793\n")
+    out = tmp_path / "out"
+    r = _cli("replay", str(bag), "--offline", "--topic", "/floor/imu", "--params", str(params), "--out", str(out),
+             "--no-plot")
+    assert r.returncode == 0, r.stderr
+    diags = _mcap_messages(out / "predictions.mcap", "/diagnostics", "diagnostic_msgs/msg/DiagnosticArray")
+    t0 = int(read_imu(open_bag(bag).__enter__(), "/floor/imu").imu.stamp_ns[0])
+    warned = [(_stamp_ns(d) - t0) * 1e-9 for _, d in diags if d.status[0].level == 1  # type: ignore[attr-defined]
+              and "reads the roll rate reversed" in d.status[0].message]  # type: ignore[attr-defined]
+    assert warned and warned[0] <= 5.0, [d.status[0].message for _, d in diags]  # type: ignore[attr-defined]
+    episodes = json.loads((out / "summary.json").read_text())["estimation"]["warnings"]
+    rev = [e for e in episodes if e["code"] == "reversed"]
+    assert rev and rev[0]["site"] == "npts" and rev[0]["start_s"] == pytest.approx(warned[0], abs=1e-6)
+    assert rev[0]["end_s"] >= rev[0]["start_s"]

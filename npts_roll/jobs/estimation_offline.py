@@ -206,9 +206,10 @@ class WarningLog:
     dropped: int = 0
     _open: dict[tuple[str, str], dict[str, Any]] = field(default_factory=dict)
 
-    def add(self, stamp_ns: int, st: EstimationStatus) -> None:
+    def add(self, stamp_ns: int, st: EstimationStatus, t0_ns: int) -> None:
+        """The status at ``stamp_ns``; times are kept from ``t0_ns`` (the record's first row)."""
         if self.t0_ns is None:
-            self.t0_ns = stamp_ns
+            self.t0_ns = t0_ns
         t_s = (stamp_ns - self.t0_ns) * 1e-9
         now = {(code, site): msg for code, site, msg in st.warnings}
         for key in list(self._open):
@@ -382,7 +383,7 @@ class OfflineEstimation:
             return 0
         stamp = self._last_est_ns
         st = status(self.estimator)
-        self.warnings.add(stamp, st)
+        self.warnings.add(stamp, st, self.tracks.t_first_ns if self.tracks.t_first_ns is not None else stamp)
         if self._sink is None:
             return 0
         self._sink.write_raw(PARAMETERS_TOPIC, stamp, parameters_message(

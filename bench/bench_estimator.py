@@ -25,6 +25,7 @@ the paper's; the estimator sees the floor IMU and the NPTS IMU (and, in one row,
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import time
 
@@ -34,7 +35,14 @@ from npts_roll.analysis.iso2631 import WeightingFilter
 from npts_roll.analysis.live_transmission import LiveTransmission
 from npts_roll.analysis.spectra import WelchConfig
 from npts_roll.core.conditioning import ACCEPTED
-from npts_roll.core.estimator import COL_PARAM, PARAM_NAMES, Estimator, EstimatorConfig, fit_track
+from npts_roll.core.estimator import (
+    COL_PARAM,
+    COL_PATIENT_FROM_FILTER,
+    PARAM_NAMES,
+    Estimator,
+    EstimatorConfig,
+    fit_track,
+)
 from npts_roll.core.params import RollParams
 from npts_roll.core.pipeline import COL_W, N_COLS, Pipeline, Predictions
 from npts_roll.sim.road_test import RoadTest, road_test
@@ -44,9 +52,11 @@ TRUTH = DEFAULT.replace(K_n_per_m=DEFAULT.K_n_per_m * 1.2, C_ns_per_m=DEFAULT.C_
                         k_n_per_m=DEFAULT.k_n_per_m * 1.25, c_ns_per_m=DEFAULT.c_ns_per_m * 0.85)
 
 
-def _run(rt: RoadTest, config: EstimatorConfig, prior: RollParams = DEFAULT) -> tuple[Estimator, np.ndarray,
-                                                                                   np.ndarray, Predictions]:
-    _, pred = Pipeline().push_batch(rt.floor.stamp_ns, rt.floor.acc, rt.floor.gyro)
+def _run(rt: RoadTest, config: EstimatorConfig, prior: RollParams = DEFAULT,
+         pipe: Pipeline | None = None) -> tuple[Estimator, np.ndarray, np.ndarray, Predictions]:
+    # The pipeline at the estimator's priors, as in the node (its open loop is the patient's
+    # until k and c are resolved).
+    _, pred = (pipe or Pipeline(params=prior)).push_batch(rt.floor.stamp_ns, rt.floor.acc, rt.floor.gyro)
     est = Estimator(params=prior, config=config)
     for site in config.measure:
         imu = getattr(rt, site)
@@ -57,23 +67,32 @@ def _run(rt: RoadTest, config: EstimatorConfig, prior: RollParams = DEFAULT) -> 
     return est, t, rows, pred
 
 
+#: Where the accuracy figures start [s of the record]: the targets are "from 60 s of road on"
+#: (set by accuracy(); the step and decimated parts keep 2 s, the conditioning's start).
+FROM_S = 2.0
+FS_HZ = 1000.0
+
+
 def _a_w(x: np.ndarray, fs_hz: float) -> float:
     y = WeightingFilter("Wk", fs_hz).apply(x - np.mean(x))
-    return float(np.sqrt(np.mean(y[int(fs_hz * 2):] ** 2)))
+    return float(np.sqrt(np.mean(y[int(fs_hz * FROM_S):] ** 2)))
 
 
 def _err(e: np.ndarray, recorded: np.ndarray) -> float:
-    skip = slice(2000, None)  # the first 2 s: conditioning start
-    return float(np.sqrt(np.mean((e[skip] - e[skip].mean() - recorded[skip]) ** 2)))
+    skip = slice(int(FS_HZ * FROM_S), None)
+    d = e[skip] - e[skip].mean() - (recorded[skip] - recorded[skip].mean())
+    return float(np.sqrt(np.mean(d ** 2)))
 
 
-def accuracy(seconds: float, truth: RollParams, seed: int) -> None:
-    rt = road_test(truth, duration_s=seconds, seed=seed)
+def accuracy(seconds: float, truth: RollParams, seed: int, rate_hz: float, from_s: float) -> None:
+    global FROM_S, FS_HZ
+    FROM_S, FS_HZ = from_s, rate_hz
+    rt = road_test(truth, duration_s=seconds, seed=seed, rate_hz=rate_hz)
     recorded = rt.patient.acc[:, 2] - 9.81
     recorded = recorded - recorded.mean()
     f = [getattr(truth, n) / getattr(DEFAULT, n) for n in PARAM_NAMES]
-    print(f"road test: {seconds:g} s, seed {seed}, truth K x{f[0]:.3g}, C x{f[1]:.3g}, k x{f[2]:.3g}, "
-          f"c x{f[3]:.3g} of the paper's values")
+    print(f"road test: {seconds:g} s at {rate_hz:g} Hz, seed {seed}, truth K x{f[0]:.3g}, C x{f[1]:.3g}, "
+          f"k x{f[2]:.3g}, c x{f[3]:.3g} of the paper's values; errors and a_w from {from_s:g} s on")
     err_open = _err(Pipeline().push_batch(rt.floor.stamp_ns, rt.floor.acc, rt.floor.gyro)[1].patient_vertical_m_s2,
                     recorded)
     # What a K, C-only estimate can reach at best: the model with the true K and C and the paper's
@@ -83,33 +102,45 @@ def accuracy(seconds: float, truth: RollParams, seed: int) -> None:
                      ("open loop, all true", truth)):
         e = Pipeline(params=p).push_batch(rt.floor.stamp_ns, rt.floor.acc, rt.floor.gyro)[1].patient_vertical_m_s2
         print(f"{label:<40} pat. RMS err {_err(e, recorded):.3f}/{err_open:.3f} = {_err(e, recorded) / err_open:.3f}"
-              f"   a_w {_a_w(e, 1000.0) / _a_w(recorded, 1000.0):.3f}")
+              f"   a_w {_a_w(e, rate_hz) / _a_w(recorded, rate_hz):.3f}")
+    e_open = Pipeline().push_batch(rt.floor.stamp_ns, rt.floor.acc, rt.floor.gyro)[1].patient_vertical_m_s2
+    print(f"{'open loop, paper values':<40} a_w {_a_w(e_open, rate_hz) / _a_w(recorded, rate_hz):.3f}")
     print(f"{'measured / estimated':<40} {'K err@end':>9} {'C err@end':>9} {'K,C<5% after':>12} "
           f"{'pat. RMS err est/open':>22} {'a_w est/rec':>11} {'k,c resolved':>12}")
     true_kc = DEFAULT.replace(k_n_per_m=truth.k_n_per_m, c_ns_per_m=truth.c_ns_per_m)
+    held = PARAM_NAMES[:2]
     for label, config, prior in (
-            ("npts (K, C; k, c held)", EstimatorConfig(measure=("npts",)), DEFAULT),
-            ("npts (K, C; k, c held at the truth)", EstimatorConfig(measure=("npts",)), true_kc),
-            ("npts (K, C, k, c)", EstimatorConfig(measure=("npts",), estimate=PARAM_NAMES), DEFAULT),
-            ("npts + patient (K, C, k, c)", EstimatorConfig(measure=("npts", "patient")), DEFAULT)):
-        est, t, rows, _ = _run(rt, config, prior)
+            ("npts, default (K, C, k, c)", EstimatorConfig(measure=("npts",)), DEFAULT),
+            ("npts (K, C; k, c held)", EstimatorConfig(measure=("npts",), estimate=held), DEFAULT),
+            ("npts (K, C; k, c held at the truth)", EstimatorConfig(measure=("npts",), estimate=held), true_kc),
+            ("npts + patient, default (K, C, k, c)", EstimatorConfig(measure=("npts", "patient")), DEFAULT)):
+        pipe = Pipeline(params=prior)
+        est, t, rows, _ = _run(rt, config, prior, pipe)
         p = {q.name: q for q in est.parameters()}
         rel = rows[:, COL_PARAM] / np.array([getattr(truth, n) for n in PARAM_NAMES]) - 1
         bad = np.flatnonzero(np.any(np.abs(rel[:, :2]) > 0.05, axis=1))
         settle_s = (t[bad[-1]] - t[0]) * 1e-9 if bad.size else 0.0
         e = Predictions.from_rows(t, np.zeros(t.size, dtype=np.int8), rows[:, :N_COLS]).patient_vertical_m_s2
         err_est = _err(e, recorded)
-        aw = _a_w(e, 1000.0) / _a_w(recorded, 1000.0)
+        aw = _a_w(e, rate_hz) / _a_w(recorded, rate_hz)
         resolved = f"{int(p['k_n_per_m'].resolved)},{int(p['c_ns_per_m'].resolved)}"
         verdict = "meets" if err_est / err_open <= 1 / 3 and abs(aw - 1) <= 0.03 else "MISSES"
+        closed = np.flatnonzero(rows[:, COL_PATIENT_FROM_FILTER] < 0.5)
+        gate = f", patient from the filter from {(t[closed[-1]] - t[0]) * 1e-9 + 1 / rate_hz:.1f} s" if closed.size else ""
+        inside = [abs(math.log(getattr(truth, q.name) / q.value)) <= 1.96 * q.sd / q.value for q in est.parameters()]
+        i60 = min(int(60 * rate_hz), t.size - 1)
         print(f"{label:<40} {rel[-1, 0]:>+9.2%} {rel[-1, 1]:>+9.2%} {settle_s:>10.1f} s "
               f"{err_est:>8.3f}/{err_open:.3f} = {err_est / err_open:.3f} {aw:>11.3f} {resolved:>12}  {verdict}"
-              + (f" (k {rel[-1, 2]:+.1%}, c {rel[-1, 3]:+.1%})" if config.estimate == PARAM_NAMES else ""))
+              + (f" (k {rel[-1, 2]:+.1%}, c {rel[-1, 3]:+.1%}; K, C at 60 s {rel[i60, 0]:+.1%}, {rel[i60, 1]:+.1%}"
+                 f"{gate}; truth in the 95 % intervals: {','.join(str(int(x)) for x in inside)})"
+                 if config.estimate == PARAM_NAMES else ""))
     print("targets: K, C within 5 % within 60 s; patient RMS error ratio <= 0.333; a_w ratio within 0.97..1.03."
           "\nThe patient targets need the true k and c: held at the paper's, the estimate is the model's at them.")
 
 
 def step(seconds: float) -> None:
+    global FROM_S, FS_HZ
+    FROM_S, FS_HZ = 2.0, 1000.0
     half = seconds / 2
     after = TRUTH.replace(K_n_per_m=TRUTH.K_n_per_m * 1.2)
     rt = road_test(TRUTH, duration_s=seconds, seed=22, params_after=after, step_at_s=half)
@@ -132,7 +163,9 @@ def step(seconds: float) -> None:
 def decimated(seconds: float, rate_hz: float) -> None:
     """Fewer measurement updates, the prediction still at every floor sample: the NPTS IMU at
     1 kHz with ``update_rate_hz`` (every sample conditioned, one update per 1/rate), beside every
-    sample updating; default configuration otherwise, with the paper's and with the true k, c."""
+    sample updating; default configuration otherwise, with the paper's and with the true k, c as priors."""
+    global FROM_S, FS_HZ
+    FROM_S, FS_HZ = 2.0, 1000.0
     rt = road_test(TRUTH, duration_s=seconds, seed=21)
     recorded = rt.patient.acc[:, 2] - 9.81
     recorded = recorded - recorded.mean()
@@ -140,7 +173,7 @@ def decimated(seconds: float, rate_hz: float) -> None:
                     recorded)
     true_kc = DEFAULT.replace(k_n_per_m=TRUTH.k_n_per_m, c_ns_per_m=TRUTH.c_ns_per_m)
     for update_hz in (0.0, rate_hz):
-        for prior, label in ((DEFAULT, "k, c held"), (true_kc, "k, c held at the truth")):
+        for prior, label in ((DEFAULT, "k, c priors: paper's"), (true_kc, "k, c priors: the truth")):
             est, t, rows, _ = _run(rt, EstimatorConfig(measure=("npts",), update_rate_hz=update_hz), prior)
             rel = rows[:, COL_PARAM] / np.array([getattr(TRUTH, n) for n in PARAM_NAMES]) - 1
             e = Predictions.from_rows(t, np.zeros(t.size, dtype=np.int8), rows[:, :N_COLS]).patient_vertical_m_s2
@@ -193,7 +226,9 @@ def cost(seconds: float, rate_hz: float) -> None:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--seconds", type=float, default=60.0, help="length of the accuracy records [s]")
+    parser.add_argument("--seconds", type=float, default=180.0, help="length of the accuracy record [s]")
+    parser.add_argument("--rate", type=float, default=500.0, help="IMU rate of the accuracy record [Hz]")
+    parser.add_argument("--from-s", type=float, default=60.0, help="accuracy figures from this time on [s]")
     parser.add_argument("--step-seconds", type=float, default=40.0, help="length of the step record [s]")
     parser.add_argument("--cost-seconds", type=float, default=6.0, help="samples timed one by one [s at 1 kHz]")
     parser.add_argument("--update-rate", type=float, default=250.0, help="update_rate_hz of the reduced-rate rows")
@@ -211,11 +246,11 @@ def main() -> int:
         parser.error("--truth takes four factors: K,C,k,c")
     truth = DEFAULT.replace(**{n: getattr(DEFAULT, n) * f for n, f in zip(PARAM_NAMES, factors, strict=True)})
     if "accuracy" in parts:
-        accuracy(args.seconds, truth, args.seed)
+        accuracy(args.seconds, truth, args.seed, args.rate, args.from_s)
     if "step" in parts:
         step(args.step_seconds)
     if "decimated" in parts:
-        decimated(args.seconds, args.update_rate)
+        decimated(60.0, args.update_rate)
     if "cost" in parts:
         cost(args.cost_seconds, args.update_rate)
     load = os.getloadavg()[0]

@@ -133,7 +133,8 @@ class EstimatorConfig:
     measure: tuple[str, ...] = ("npts",)
     #: Parameters the measurements correct (PARAM_NAMES); the others are held exactly at their
     #: prior (the estimate is the model's at that value; their prior standard deviation is what
-    #: they report). Empty: all four. From an NPTS IMU alone the mattress acts through the
+    #: they report). Empty: all four; ``("none",)``: none (every parameter held, the filter a
+    #: state estimator for a vehicle whose parameters are known). From an NPTS IMU alone the mattress acts through the
     #: patient's 1 % of the mass, but that mass is nearly tuned to the NPTS vertical mode (an
     #: absorber), and tens of seconds of road resolve k and c. Until both are resolved the
     #: patient estimate is the open loop's (the pipeline's at the priors), and the status says
@@ -188,6 +189,8 @@ class EstimatorConfig:
         estimate = tuple(self.estimate)
         if not estimate:
             estimate = PARAM_NAMES
+        elif estimate == ("none",):  # every parameter held: a state estimator for a known vehicle
+            estimate = ()
         if any(e not in PARAM_NAMES for e in estimate) or len(set(estimate)) != len(estimate):
             raise ParameterError(f"estimate must name some of {', '.join(PARAM_NAMES)} once each, got {estimate!r}")
         object.__setattr__(self, "estimate", tuple(n for n in PARAM_NAMES if n in estimate))

@@ -369,3 +369,58 @@ def test_a_numerical_restart_is_counted_warned_and_recovered(road: RoadTest) -> 
     assert 6.0 <= first["numerical_restart"] <= 7.0
     assert est.blind() == []  # 2 s later the window holds no restart: seen again
     assert np.all(np.isfinite(est._z)) and _value(est, "K_n_per_m") == pytest.approx(TRUTH.K_n_per_m, rel=0.05)
+
+
+# --- unsynchronised stamps, model mismatch, interval coverage -----------------------------------
+
+
+def test_unsynchronised_imus_at_different_rates_with_an_offset_are_applied_at_their_own_time() -> None:
+    # Simulated at 1 kHz: the floor IMU takes every tenth sample (100 Hz), the NPTS IMU every
+    # fourth from the third (250 Hz: 3, 7, 11 ms ... never on a floor stamp, up to 9 ms between),
+    # its clock 0.25 s ahead. Applied at the next floor stamp instead, the fit fails.
+    rt1 = road_test(TRUTH, duration_s=10.0, rate_hz=1000.0, seed=12)
+    f, n = rt1.floor, rt1.npts
+    floor = Imu(f.stamp_ns[::10], f.acc[::10], f.gyro[::10])
+    npts = Imu(n.stamp_ns[3::4] + 250_000_000, n.acc[3::4], n.gyro[3::4])
+    assert np.all(np.isin(npts.stamp_ns - 250_000_000, floor.stamp_ns, invert=True))
+    rt = RoadTest(floor, npts, rt1.patient, rt1.patient_vertical_m_s2, rt1.params, None, None)
+    config = EstimatorConfig(measure=("npts",), stamp_offset_s=-0.25)
+    est, t, rows, _ = _estimate(rt, config, npts=npts)
+    assert est.counts["late"] == 0 and est.counts["updates"] > 2400
+    for name in ("K_n_per_m", "C_ns_per_m"):
+        assert _value(est, name) == pytest.approx(getattr(TRUTH, name), rel=0.05), name
+    rel_s = (t - t[0]) * 1e-9
+    nis, upper = fit_track(t, rows, config)
+    assert np.all(nis[rel_s > 3.0] <= upper[rel_s > 3.0]), "the fit warned on a consistent record"
+    assert est.blind() == []
+
+
+def test_a_model_the_filter_does_not_share_stays_in_its_intervals_or_warns() -> None:
+    # The truth's geometry differs from the filter's (springs 30 % further apart, the NPTS centre
+    # of mass 20 % higher): not a parameter the filter knows. No silent failure: each estimate's
+    # stated interval holds the truth, or the fit warns.
+    base = TRUTH
+    other = base.replace(d_m=base.d_m * 1.3, h_m=base.h_m * 1.2)
+    rt = road_test(other, duration_s=12.0, seed=13)
+    config = EstimatorConfig(measure=("npts", "patient"))
+    est, t, rows, _ = _estimate(rt, config)
+    rel_s = (t - t[0]) * 1e-9
+    nis, upper = fit_track(t, rows, config)
+    warned = bool(np.any(nis[rel_s > 3.0] > upper[rel_s > 3.0]))
+    inside = all(_inside(p, getattr(other, p.name)) for p in est.parameters())
+    assert inside or warned, [(p.name, p.value, p.sd, getattr(other, p.name)) for p in est.parameters()]
+
+
+def test_stated_intervals_cover_the_truth_over_seeds() -> None:
+    # Eight road tests, K, C, k, c each 15-30 % off, both IMUs: the 95 % intervals must hold the
+    # truth about 95 % of the time. With 32 draws, 26 or fewer inside has probability 1.6 % for
+    # a calibrated 95 % interval (binomial); an overconfident filter lands there.
+    inside = 0
+    rng = np.random.default_rng(40)
+    for seed in range(8):
+        f = rng.uniform(0.15, 0.3, 4) * rng.choice([-1.0, 1.0], 4) + 1.0
+        truth = DEFAULT.replace(**{n: getattr(DEFAULT, n) * x for n, x in zip(PARAM_NAMES, f, strict=True)})
+        rt = road_test(truth, duration_s=8.0, seed=100 + seed)
+        est, _, _, _ = _estimate(rt, EstimatorConfig(measure=("npts", "patient")))
+        inside += sum(_inside(p, getattr(truth, p.name)) for p in est.parameters())
+    assert inside >= 27, inside

@@ -304,3 +304,52 @@ def test_a_body_imu_high_passed_unlike_the_floor_is_not_measured_and_says_why() 
     note = TransmissionPath._settings_note(other)
     assert note.startswith("not measured: estimation.npts_imu.highpass_hz 0.5 Hz is not the floor's "
                            "conditioning.highpass_hz 0.05 Hz")
+
+
+def test_a_measured_imu_that_stops_is_warned_within_5_s_with_the_reason(harness: Harness) -> None:
+    """Over DDS, in real time: floor and NPTS IMUs for 4 s, then the NPTS IMU stops while the
+    floor goes on; the node's estimation status WARNs within 5 s that it has no NPTS sample, and
+    said nothing of the kind before."""
+    import time
+
+    ns = f"/t_est_blind_{next(_NS)}"
+    rate = 200.0
+    rt = road_test(TRUTH, duration_s=10.0, rate_hz=rate, seed=14)
+    proc = NodeProcess(node_command(ns, *LOSSLESS_ARGS, "estimation.measure:=npts/imu"))
+    client = EstimateClient(harness, ns)
+    stop_at = int(4.0 * rate)
+    stopped_wall = None
+    try:
+        proc.wait_for("npts_roll roll_node ready")
+        harness.spin_until(lambda: client.floor_pub.get_subscription_count() >= 1
+                           and client.npts_imu_pub.get_subscription_count() >= 1
+                           and client.subs[0].get_publisher_count() >= 1, START_TIMEOUT_S, "discovery")
+        n = rt.floor.stamp_ns.size
+        chunk = int(rate / 10)
+        start = time.monotonic()
+        for lo in range(0, n, chunk):  # 0.1 s of samples every 0.1 s of wall time
+            hi = min(n, lo + chunk)
+            if lo < stop_at:
+                client.publish(client.npts_imu_pub, rt.npts, lo, min(hi, stop_at))
+            elif stopped_wall is None:
+                stopped_wall = time.monotonic()
+                seen_before = len(client.diag)
+            client.publish(client.floor_pub, rt.floor, lo, hi)
+            harness.spin_until(after(max(0.0, start + (lo + chunk) / rate - time.monotonic())), 2.0, "pacing")
+        harness.spin_until(after(1.2), 3.0, "one more diagnostics period")
+    finally:
+        proc.stop(signal.SIGINT)
+        client.close()
+    assert stopped_wall is not None
+    before = client.diag[:seen_before]
+    after_stop = client.diag[seen_before:]
+    assert not any("no usable sample" in d.message for d in before), [d.message for d in before]
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    warned = [d for d in after_stop if d.level == DiagnosticStatus.WARN and "no usable sample from the npts IMU" in d.message]
+    assert warned, [d.message for d in after_stop]
+    # Within 5 s of floor time after the NPTS IMU's last sample (the status's own clock).
+    kv = {v.key: v.value for v in warned[0].values}
+    assert "silent(npts)" in kv["blind"]
+    first_index = after_stop.index(warned[0])
+    assert first_index <= 5, [d.message for d in after_stop]  # 1 Hz statuses: within 5 s of wall time

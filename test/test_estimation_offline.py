@@ -50,7 +50,7 @@ def test_offline_replay_writes_estimates_parameters_and_tracks(bag: Path, tmp_pa
         assert p["resolved"], p
         assert p["value"] == pytest.approx(getattr(TRUTH, name), rel=0.05), p
         lo, hi = p["interval_95"]
-        assert lo < p["value"] < hi
+        assert lo <= getattr(TRUTH, name) <= hi, p  # the truth, not the value it was built around
     assert est["fit"]["ok"], est["fit"]["message"]
     assert "estimation.png" in summary["files"] and (out / "estimation.png").stat().st_size > 10_000
     with open_bag(out / "predictions.mcap") as source:

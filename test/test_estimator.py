@@ -195,10 +195,12 @@ def test_second_imu_at_another_rate_with_a_clock_offset_and_drops(road: RoadTest
     assert not wrong.fit().ok
 
 
-def test_streaming_in_any_arrival_order_gives_the_batch_numbers() -> None:
-    rt = road_test(TRUTH, duration_s=2.0, seed=6)
+def test_streaming_in_any_arrival_order_gives_the_batch_numbers(road: RoadTest) -> None:
+    rt = road  # 12 s: the patient gate opens on the way, so both of its paths run
     config = EstimatorConfig(measure=("npts",))
     _, t_batch, rows_batch, pred = _estimate(rt, config)
+    gate = rows_batch[:, COL_PATIENT_FROM_FILTER]
+    assert gate[0] == 0.0 and gate[-1] == 1.0
     est = Estimator(config=config)
     n = rt.npts
     # The NPTS samples arrive 3 floor samples late, one at a time, the floor rows one at a time.

@@ -207,6 +207,7 @@ class Estimator:
         self.patient_gate = tuple(n for n in ("k_n_per_m", "c_ns_per_m") if n in cfg.estimate)
         self._gate_idx = np.array([PARAM_NAMES.index(n) for n in self.patient_gate], dtype=np.int64)
         self._gate_ratio = cfg.resolved_variance_ratio
+        self._gate_cols = [COL_PARAM_RATIO.start + int(i) for i in self._gate_idx]
         #: Whether the last estimate row's patient outputs were the filter's.
         self.patient_from_filter = not self.patient_gate
         self._r_var = np.zeros((len(SITES), N_Y))
@@ -425,7 +426,14 @@ class Estimator:
                    self._init_sd, self._ln_prior, self._estimated, self._exc_threshold, self.integrator.dt_s,
                    a, b, c, self._es, self._exc, self._z, self._cov, self._w, self._mon, est, nis)
         del self._ms[:used]
-        if self._gate_idx.size:
+        if self._gate_idx.size and n == 1:  # the live path: the same test on one row's scalars
+            row = est[0]
+            one = all(row[self._gate_cols[i]] < self._gate_ratio for i in range(len(self._gate_cols)))
+            row[COL_PATIENT_FROM_FILTER] = 1.0 if one else 0.0
+            if not one:
+                row[COL_PATIENT_Y] = fl_open[0]
+            self.patient_from_filter = one
+        elif self._gate_idx.size:
             ok = np.all(est[:, COL_PARAM_RATIO][:, self._gate_idx] < self._gate_ratio, axis=1)
             est[:, COL_PATIENT_FROM_FILTER] = ok
             if not ok.all():

@@ -35,7 +35,7 @@ def _docs(cls: type) -> dict[str, str]:
 
 _ESTIMATOR_DOCS = {
     "estimate": "Parameters the measurements correct, comma separated (K_n_per_m, C_ns_per_m, k_n_per_m, "
-                "c_ns_per_m); empty: all four. The others are held exactly at their priors.",
+                "c_ns_per_m); empty: all four; none: none. The others are held exactly at their priors.",
     "prior_rel_sd": "Prior standard deviation of the log of K, C, k, c (0.3: 30 %).",
     "walk_rel_per_sqrt_s": "Random walk of the log parameters [1/sqrt(s)]: how fast they may change.",
     "accel_noise_m_s2": "Measured IMUs' accelerometer noise, standard deviation per sample [m/s^2].",

@@ -363,6 +363,9 @@ def test_an_imu_too_slow_for_the_modes_is_warned_as_rate(road: RoadTest) -> None
     _, first = _stream_reasons(road, Imu(n.stamp_ns[::100], n.acc[::100], n.gyro[::100]))  # 10 Hz
     assert "rate" in first and first["rate"] <= 5.0, first
     assert "silent" not in first
+    # Updates thinned on purpose (update_rate_hz: 10) from a good 1 kHz IMU: not a rate problem.
+    _, thinned = _stream_reasons(road, n, EstimatorConfig(measure=("npts",), update_rate_hz=10.0))
+    assert "rate" not in thinned, thinned
 
 
 def test_a_numerical_restart_is_counted_warned_and_recovered(road: RoadTest) -> None:

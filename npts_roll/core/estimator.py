@@ -565,9 +565,11 @@ class Estimator:
                                        f"floor's by more than estimation.max_delay_s ({self.config.max_delay_s:g} s); "
                                        "set estimation.stamp_offset_s"))
             rate = seen / span_s if span_s > 0 else 0.0
-            if rate < MIN_UPDATE_RATE_HZ and not late:
+            # update_rate_hz thins the updates on purpose: below it, not below the modes' need.
+            need = min(MIN_UPDATE_RATE_HZ, 0.5 * self.config.update_rate_hz) if self._update_ns else MIN_UPDATE_RATE_HZ
+            if rate < need and not late:
                 out.append(BlindReason(site, "rate", f"the {name} gives {rate:.1f} usable samples/s, below the "
-                                       f"{MIN_UPDATE_RATE_HZ:g} the model's modes need"))
+                                       f"{need:g} the model's modes need"))
         return out
 
     def parameters(self) -> list[ParameterEstimate]:

@@ -112,3 +112,17 @@ def test_the_time_panels_have_their_titles_events_and_no_text_over_another(tmp_p
     plot_report(path, spectra, history=history)
     carried = read_history(path)
     assert carried is not None and carried["shock_count"] == 6 and len(carried["shock_events"]) == 4
+
+
+def test_plot_report_takes_exactly_the_options_of_report_figure() -> None:
+    # plot_report forwards its keyword options to report_figure (ReportOptions types them): an option
+    # added to one and not the other would be refused by plot_report, or never reach the figure.
+    import inspect
+
+    from npts_roll.jobs.report import ReportOptions, report_figure
+
+    params = inspect.signature(report_figure).parameters
+    drawn = {name: p.annotation for name, p in params.items() if p.kind is inspect.Parameter.KEYWORD_ONLY}
+    typed = {name: getattr(t, "__forward_arg__", t) for name, t in ReportOptions.__annotations__.items()}
+    assert drawn == typed
+    assert set(drawn) >= {"title", "metrics", "band_limit_hz", "caveats", "history"}  # what the replay passes

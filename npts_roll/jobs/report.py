@@ -31,7 +31,7 @@ import traceback
 from collections.abc import Mapping, Sequence
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict, Unpack
 
 import numpy as np
 
@@ -89,32 +89,33 @@ def metrics_text(metrics: Mapping[str, Mapping[str, Any] | None], band_limit_hz:
     return "\n".join(lines)
 
 
+class ReportOptions(TypedDict, total=False):
+    """The keyword options of :func:`report_figure` and :func:`plot_report` (defaults: report_figure's)."""
+
+    title: str
+    before: dict[str, Spectrum] | None
+    fmax_hz: float
+    metrics: Mapping[str, Mapping[str, Any] | None] | None
+    band_limit_hz: float | None
+    caveats: Sequence[str] | None
+    history: Mapping[str, Any] | None
+
+
 def plot_report(
     path: str | Path,
     predicted: dict[str, Spectrum],
     measured: dict[str, Spectrum] | None = None,
-    *,
-    title: str = "",
-    before: dict[str, Spectrum] | None = None,
-    fmax_hz: float = 40.0,
-    metrics: Mapping[str, Mapping[str, Any] | None] | None = None,
-    band_limit_hz: float | None = None,
-    caveats: Sequence[str] | None = None,
-    history: Mapping[str, Any] | None = None,
+    **options: Unpack[ReportOptions],
 ) -> Path:
-    """PSD panels (the floor's too when given); measured spectra overlaid, a 'before' prediction for fits.
+    """:func:`report_figure` into the PNG ``path``, its caveats (and time history) in the PNG's text chunks.
 
-    ``history`` (:meth:`npts_roll.jobs.timeseries.ReplayTimeSeries.plot_data`) adds the time-history
-    panels below the spectra, and :data:`HISTORY_KEY` to the PNG's text chunks.
-
-    ``metrics`` (summary.json's ``iso2631``) adds the ISO 2631-1 box; ``band_limit_hz`` shades the
-    frequencies above it. The axis ends at ``fmax_hz`` or at Nyquist, whichever is lower; for a
-    band-limited record (a slow IMU) at Nyquist (up to 100 Hz), so the shaded band shows.
+    ``history`` (:meth:`npts_roll.jobs.timeseries.ReplayTimeSeries.plot_data`) adds
+    :data:`HISTORY_KEY` to the text chunks, beside :data:`CAVEATS_KEY`.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
-    fig = report_figure(predicted, measured, title=title, before=before, fmax_hz=fmax_hz, metrics=metrics,
-                        band_limit_hz=band_limit_hz, caveats=caveats, history=history)
+    fig = report_figure(predicted, measured, **options)
+    title, caveats, history = options.get("title", ""), options.get("caveats"), options.get("history")
     out = Path(path)
     # PNG tEXt chunks (matplotlib's print_png metadata, PNG spec 11.3.4): the caveats travel with the image.
     metadata = {"Title": title or "npts_roll report", CAVEATS_KEY: json.dumps(list(caveats or []))}
@@ -172,7 +173,16 @@ def report_figure(
     caveats: Sequence[str] | None = None,
     history: Mapping[str, Any] | None = None,
 ) -> Any:
-    """The matplotlib Figure :func:`plot_report` draws (Agg, no pyplot state)."""
+    """The matplotlib Figure :func:`plot_report` draws (Agg, no pyplot state): PSD panels (the floor's
+    too when given), measured spectra overlaid, a 'before' prediction for fits.
+
+    ``history`` (:meth:`npts_roll.jobs.timeseries.ReplayTimeSeries.plot_data`) adds the time-history
+    panels below the spectra.
+
+    ``metrics`` (summary.json's ``iso2631``) adds the ISO 2631-1 box; ``band_limit_hz`` shades the
+    frequencies above it. The axis ends at ``fmax_hz`` or at Nyquist, whichever is lower; for a
+    band-limited record (a slow IMU) at Nyquist (up to 100 Hz), so the shaded band shows.
+    """
     from matplotlib.figure import Figure
     from matplotlib.ticker import NullLocator
 

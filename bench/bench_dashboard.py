@@ -36,6 +36,7 @@ import signal
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -54,29 +55,42 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networki
 # --- the clients, as a subprocess ----------------------------------------------------------------
 
 
-async def _ws_client(port: int, counts: list[int], index: int, subscribed: asyncio.Event) -> None:
+async def _ws_client(port: int, counts: list[int], index: int, subscribed: asyncio.Event, *, subprotocol: str,
+                     everything: bool) -> None:
+    """One Foxglove client: subscribes to every advertised channel (``everything``) or to the JSON ones, counts
+    the message frames (op 0x01) it receives."""
     from websockets.asyncio.client import connect
 
-    async with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], max_size=None) as ws:  # type: ignore[list-item]
+    async with connect(f"ws://127.0.0.1:{port}", subprotocols=[subprotocol], max_size=None) as ws:  # type: ignore[list-item]
         async for frame in ws:
             if isinstance(frame, str):
                 msg = json.loads(frame)
                 if msg.get("op") == "advertise":
-                    subs = [{"id": ch["id"], "channelId": ch["id"]} for ch in msg["channels"]]
-                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    chans = [c for c in msg["channels"] if everything or c["encoding"] == "json"]
+                    await ws.send(json.dumps({"op": "subscribe",
+                                              "subscriptions": [{"id": c["id"], "channelId": c["id"]} for c in chans]}))
                     subscribed.set()
             elif frame[:1] == b"\x01":
                 counts[index] += 1
 
 
-def run_ws_clients(port: int, n: int) -> None:
-    """n Foxglove clients subscribed to everything, until SIGINT; then one line of counts."""
+def run_foxglove_clients(port: int, n: int, *, subprotocol: str = "foxglove.sdk.v1",
+                         everything: Callable[[int], bool] = lambda i: True,
+                         on_subscribed: Callable[[], None] | None = None) -> list[int]:
+    """n Foxglove clients in this process until SIGINT; returns the messages each received.
+
+    Client ``i`` takes every channel if ``everything(i)``, else the JSON ones. Once all are
+    subscribed, ``on_subscribed()`` runs and "CLIENTS subscribed" is printed (what the parent waits for).
+    """
     counts = [0] * n
 
     async def main() -> None:
         events = [asyncio.Event() for _ in range(n)]
-        tasks = [asyncio.create_task(_ws_client(port, counts, i, events[i])) for i in range(n)]
+        tasks = [asyncio.create_task(_ws_client(port, counts, i, events[i], subprotocol=subprotocol,
+                                                everything=everything(i))) for i in range(n)]
         await asyncio.gather(*(e.wait() for e in events))
+        if on_subscribed is not None:
+            on_subscribed()
         print("CLIENTS subscribed", flush=True)
         stop = asyncio.Event()
         asyncio.get_running_loop().add_signal_handler(signal.SIGINT, stop.set)
@@ -85,6 +99,12 @@ def run_ws_clients(port: int, n: int) -> None:
             t.cancel()
 
     asyncio.run(main())
+    return counts
+
+
+def run_ws_clients(port: int, n: int) -> None:
+    """n Foxglove clients subscribed to everything, until SIGINT; then one line of counts."""
+    counts = run_foxglove_clients(port, n)
     print("CLIENTS received " + " ".join(str(c) for c in counts), flush=True)
 
 
@@ -169,13 +189,24 @@ def start_dashboard(namespace: str, *extra: str) -> tuple[lat.Proc, int, int]:
     return dashboard, int(ports[1]), int(ports[2])
 
 
-def measure(listener: lat.Listener, scenario: str, seconds: float, index: int) -> Row:
-    namespace = f"/bench_dash_{index}"
+def start_node(listener: lat.Listener, namespace: str) -> lat.Proc:
+    """``roll_node`` on ``namespace``, its ``patient/accel`` watched by ``listener``, once it is ready
+    (stopped again if it never is)."""
     node = lat.Proc([sys.executable, "-m", "npts_roll.ros.node", "--ros-args", "-r", f"__ns:={namespace}"])
-    dashboard = clients = None
     listener.watch(namespace)
     try:
         node.wait_for("npts_roll roll_node ready")
+    except BaseException:
+        node.stop()
+        raise
+    return node
+
+
+def measure(listener: lat.Listener, scenario: str, seconds: float, index: int) -> Row:
+    namespace = f"/bench_dash_{index}"
+    node = start_node(listener, namespace)
+    dashboard = clients = None
+    try:
         if scenario != "node":
             dashboard, page_port, ws_port = start_dashboard(namespace)
             if scenario != "dashboard":
@@ -183,11 +214,7 @@ def measure(listener: lat.Listener, scenario: str, seconds: float, index: int) -
                 clients = lat.Proc([sys.executable, __file__, "--role", role, "--port", str(port), "--clients", "5"])
                 clients.wait_for("CLIENTS subscribed", timeout_s=120)
             time.sleep(2.0)  # the dashboard's subscriptions matched
-        listener.wait_publisher()
-        pub = lat.Proc([sys.executable, lat.__file__, "--role", "publisher", "--namespace", namespace,
-                        "--rate", "1000", "--seconds", str(seconds)])
-        while not listener.latencies and pub.proc.poll() is None:
-            listener.spin_once(0.001)
+        pub = lat.start_publisher(listener, namespace, 1000, seconds)
         c0 = [_cpu([node]), _cpu([dashboard]), _cpu([clients])]
         t0 = time.monotonic()
         listener.spin_while(pub)

@@ -425,6 +425,18 @@ def percentile(values: list[int], q: float) -> float:
     return s[min(len(s) - 1, round(q / 100.0 * (len(s) - 1)))] / 1e3
 
 
+def start_publisher(listener: Listener, namespace: str, rate_hz: float, seconds: float, *extra: str) -> Proc:
+    """The paced floor IMU publisher on ``namespace`` (``extra``: more of its options), once ``listener``
+    has matched the target's output and the first answer has come (or the publisher ended first):
+    what comes after is the publishing window, over which CPU is measured."""
+    listener.wait_publisher()
+    pub = Proc([sys.executable, __file__, "--role", "publisher", "--namespace", namespace,
+                "--rate", str(rate_hz), "--seconds", str(seconds), *extra])
+    while not listener.latencies and pub.proc.poll() is None:
+        listener.spin_once(0.001)
+    return pub
+
+
 def measure(listener: Listener, target: str, rate_hz: float, seconds: float, node_args: list[str]) -> Result:
     namespace = f"/bench_{target}"
     if target in RELAYS:
@@ -445,12 +457,8 @@ def measure(listener: Listener, target: str, rate_hz: float, seconds: float, nod
     target_proc = Proc(cmd)
     try:
         target_proc.wait_for(ready)
-        listener.wait_publisher()
-        pub = Proc([sys.executable, __file__, "--role", "publisher", "--namespace", namespace,
-                    "--rate", str(rate_hz), "--seconds", str(seconds), *(["--npts"] if estimating else [])])
         # CPU over the publishing window only: from the first sample to the last.
-        while not listener.latencies and pub.proc.poll() is None:
-            listener.spin_once(0.001)
+        pub = start_publisher(listener, namespace, rate_hz, seconds, *(["--npts"] if estimating else []))
         cpu0, t0 = cpu_seconds(target_proc.proc.pid), time.monotonic()
         listener.spin_while(pub)
         cpu1, t1 = cpu_seconds(target_proc.proc.pid), time.monotonic()

@@ -1,7 +1,8 @@
 """Trial: 20 Foxglove clients on ``npts-roll dashboard`` at 1 kHz, one of them never reading.
 
-The set-up of ``bench/bench_dashboard.py`` (its ``start_dashboard`` too) (a paced 1 kHz floor IMU publisher, ``roll_node``,
-this process taking ``receive wall clock - stamp`` of every ``patient/accel``), first with the
+The set-up of ``bench/bench_dashboard.py``, its ``start_node``, ``start_dashboard`` and Foxglove
+clients too (a paced 1 kHz floor IMU publisher, ``roll_node``, this process taking ``receive wall
+clock - stamp`` of every ``patient/accel``), first with the
 node alone (``--baseline-seconds``), then for ``--seconds`` with ``npts-roll dashboard`` and 20
 clients in one subprocess (the ``websockets`` package, subprotocol ``foxglove.websocket.v1``):
 
@@ -25,10 +26,8 @@ DDS stays on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) on its own d
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import os
-import signal
 import socket
 import sys
 import threading
@@ -42,7 +41,7 @@ os.environ.setdefault("ROS_DOMAIN_ID", "66")
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_node_latency as lat  # after the environment, which rclpy reads
-from bench_dashboard import start_dashboard
+from bench_dashboard import run_foxglove_clients, start_dashboard, start_node
 
 from npts_roll.dashboard.views import JSON_CHANNELS
 from npts_roll.io import topics
@@ -51,22 +50,6 @@ SUBPROTOCOL = "foxglove.websocket.v1"
 
 
 # --- the clients, as a subprocess ----------------------------------------------------------------
-
-
-async def _reader(port: int, counts: list[int], index: int, everything: bool, subscribed: asyncio.Event) -> None:
-    from websockets.asyncio.client import connect
-
-    async with connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL], max_size=None) as ws:  # type: ignore[list-item]
-        async for frame in ws:
-            if isinstance(frame, str):
-                msg = json.loads(frame)
-                if msg.get("op") == "advertise":
-                    chans = [c for c in msg["channels"] if everything or c["encoding"] == "json"]
-                    await ws.send(json.dumps({"op": "subscribe",
-                                              "subscriptions": [{"id": c["id"], "channelId": c["id"]} for c in chans]}))
-                    subscribed.set()
-            elif frame[:1] == b"\x01":
-                counts[index] += 1
 
 
 def _masked_text(text: str) -> bytes:
@@ -101,7 +84,6 @@ def _stalled_once(port: int, n_channels: int) -> None:
 
 def run_clients(port: int, n: int, n_channels: int) -> None:
     """n-1 reading clients and 1 that never reads, until SIGINT; then a line of counts."""
-    counts = [0] * (n - 1)
     reconnects = [0]
     stop_stalled = threading.Event()
 
@@ -110,19 +92,9 @@ def run_clients(port: int, n: int, n_channels: int) -> None:
             _stalled_once(port, n_channels)
             reconnects[0] += 1
 
-    async def main() -> None:
-        events = [asyncio.Event() for _ in range(n - 1)]
-        tasks = [asyncio.create_task(_reader(port, counts, i, i < 2, events[i])) for i in range(n - 1)]
-        await asyncio.gather(*(e.wait() for e in events))
-        threading.Thread(target=stalled, daemon=True).start()
-        print("CLIENTS subscribed", flush=True)
-        stop = asyncio.Event()
-        asyncio.get_running_loop().add_signal_handler(signal.SIGINT, stop.set)
-        await stop.wait()
-        for t in tasks:
-            t.cancel()
-
-    asyncio.run(main())
+    # 17 take the JSON channels as the page does, 2 every channel; the stalled one starts once they are subscribed.
+    counts = run_foxglove_clients(port, n - 1, subprotocol=SUBPROTOCOL, everything=lambda i: i < 2,
+                                  on_subscribed=threading.Thread(target=stalled, daemon=True).start)
     stop_stalled.set()
     print(f"CLIENTS received {' '.join(map(str, counts))} stalled_connections {reconnects[0] + 1}", flush=True)
 
@@ -138,17 +110,11 @@ def diagnostics(port: int) -> dict[str, Any]:
 
 def run_node(listener: lat.Listener, namespace: str, seconds: float, extra: Any = None) -> tuple[float, float, float]:
     """Publish at 1 kHz for ``seconds``; (p50 us, p99 us, node CPU %). ``extra(node)`` runs alongside."""
-    node = lat.Proc([sys.executable, "-m", "npts_roll.ros.node", "--ros-args", "-r", f"__ns:={namespace}"])
-    listener.watch(namespace)
+    node = start_node(listener, namespace)
     try:
-        node.wait_for("npts_roll roll_node ready")
         ctx = extra(namespace) if extra else None
         try:
-            listener.wait_publisher()
-            pub = lat.Proc([sys.executable, lat.__file__, "--role", "publisher", "--namespace", namespace,
-                            "--rate", "1000", "--seconds", str(seconds)])
-            while not listener.latencies and pub.proc.poll() is None:
-                listener.spin_once(0.001)
+            pub = lat.start_publisher(listener, namespace, 1000, seconds)
             c0, t0 = lat.cpu_seconds(node.proc.pid), time.monotonic()
             listener.spin_while(pub)
             c1, t1 = lat.cpu_seconds(node.proc.pid), time.monotonic()

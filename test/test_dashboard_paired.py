@@ -132,7 +132,7 @@ def test_without_the_token_with_a_wrong_one_or_without_tls_nothing_is_sent(paire
     assert paired.d.diagnostics()["clients"] == []
 
 
-def test_a_hundred_wrong_tokens_are_rate_limited_and_then_even_the_right_one_waits(paired: Paired) -> None:
+def test_a_hundred_wrong_tokens_are_held_off_and_the_right_one_still_opens(paired: Paired) -> None:
     statuses = []
     for i in range(100):
         with pytest.raises(InvalidStatus) as refused:
@@ -140,10 +140,10 @@ def test_a_hundred_wrong_tokens_are_rate_limited_and_then_even_the_right_one_wai
         statuses.append(refused.value.response.status_code)
     assert statuses[:10] == [401] * 10  # Pairing's default: 10 wrong tokens a minute per peer
     assert set(statuses[10:]) == {429}
-    with pytest.raises(InvalidStatus) as held:
-        wss(paired, f"?token={paired.token}")
-    assert held.value.response.status_code == 429
-    assert paired.d.link.pairing is not None and paired.d.link.pairing.rate_limited_count >= 91
+    # The right token from the same address opens: no stranger sharing it locks a tablet out.
+    with wss(paired, f"?token={paired.token}") as ws:
+        assert first_data(paired, ws) == b"\x00\x01\x00\x00paired"
+    assert paired.d.link.pairing is not None and paired.d.link.pairing.rate_limited_count == 90
 
 
 def test_the_page_trades_the_token_for_a_strict_session_cookie_that_opens_config_and_the_websocket(

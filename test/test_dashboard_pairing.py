@@ -165,10 +165,11 @@ def test_tokens_are_compared_as_digests_of_one_length(monkeypatch: pytest.Monkey
     assert seen == [(32, 32)] * 4
 
 
-def test_a_hundred_wrong_tokens_hold_the_peer_off_but_not_another(caplog: pytest.LogCaptureFixture) -> None:
+def test_a_hundred_wrong_tokens_hold_the_peer_off_with_back_off_and_the_right_token_still_opens(
+        caplog: pytest.LogCaptureFixture) -> None:
     clock = Clock()
     seen: list[tuple[str, Outcome, int]] = []
-    p = Pairing(TOKEN, clock=clock, max_failures_per_peer=10, window_s=60.0, max_failures_global=100,
+    p = Pairing(TOKEN, clock=clock, max_failures_per_peer=10, window_s=60.0, hold_off_s=60.0, max_hold_off_s=200.0,
                 on_failure=lambda peer, outcome, n: seen.append((peer, outcome, n)))
     caplog.set_level(logging.WARNING, logger="npts_roll.dashboard.pairing")
     verdicts = []
@@ -178,34 +179,37 @@ def test_a_hundred_wrong_tokens_hold_the_peer_off_but_not_another(caplog: pytest
     outcomes = [v.outcome for v in verdicts]
     assert outcomes[:10] == [Outcome.WRONG] * 10
     assert outcomes[10:] == [Outcome.RATE_LIMITED] * 90
-    # The right token from the same peer: refused, and not even compared, until the window passes.
-    held = p.check_token(TOKEN, "192.0.2.66")
-    assert held.outcome is Outcome.RATE_LIMITED
-    assert 58.0 < held.retry_after_s <= 60.0
-    # Another peer is not held off (10 failures in all, under the global 100).
-    assert p.check_token(TOKEN, "192.0.2.67").ok
-    clock.t += held.retry_after_s + 0.001
+    # Held off for 60 s from the tenth wrong token (at t = 0.09 s), told on the last one at 0.99 s.
+    assert verdicts[-1].retry_after_s == pytest.approx(60.0 - 0.9)
+    # The right token is let in, from the held-off peer too: nothing a stranger sharing its
+    # address (or its IPv6 /64) does locks a tablet out.
     assert p.check_token(TOKEN, "192.0.2.66").ok
+    assert p.check_token(TOKEN, "192.0.2.67").ok
+    # Back-off: ten more wrong ones after the hold-off hold the peer off twice as long, then 200 s (the cap).
+    for hold in (120.0, 200.0, 200.0):
+        clock.t += 1000.0
+        for _ in range(10):
+            last = p.check_token("guess-again-aaaaaaaaaaaaaaaaaaaa", "192.0.2.66")
+        assert last.outcome is Outcome.WRONG
+        held = p.check_token("guess-again-aaaaaaaaaaaaaaaaaaaa", "192.0.2.66")
+        assert held.outcome is Outcome.RATE_LIMITED and held.retry_after_s == pytest.approx(hold)
 
-    # Each wrong token logged with the peer's address; the hold-off once, not 91 times.
+    # Each wrong token logged with the peer's address; each hold-off once, not 90 times.
     lines = [r.getMessage() for r in caplog.records]
-    assert sum("wrong pairing token from 192.0.2.66" in m for m in lines) == 10
-    assert sum("held off" in m and "192.0.2.66" in m for m in lines) == 1
-    assert [s for s in seen if s[1] is Outcome.WRONG] == [("192.0.2.66", Outcome.WRONG, n) for n in range(1, 11)]
-    assert p.wrong_count == 10 and p.rate_limited_count == 91
+    assert sum("wrong pairing token from 192.0.2.66" in m for m in lines) == 40
+    assert sum("held off" in m and "192.0.2.66" in m for m in lines) == 4
+    assert [s for s in seen if s[1] is Outcome.WRONG][:10] == [("192.0.2.66", Outcome.WRONG, n) for n in range(1, 11)]
+    assert p.wrong_count == 40 and p.rate_limited_count == 93
 
 
-def test_the_global_limit_holds_off_every_peer_but_not_open_sessions() -> None:
+def test_a_guesser_with_many_addresses_refuses_no_one_the_right_token() -> None:
     clock = Clock()
-    p = Pairing(TOKEN, clock=clock, max_failures_per_peer=5, window_s=30.0, max_failures_global=20)
+    p = Pairing(TOKEN, clock=clock, max_failures_per_peer=5, window_s=30.0)
     tablet = p.open_session()
-    for i in range(20):  # a guesser with many addresses, one guess each
-        assert p.check_token("wrong-wrong-wrong-wrong-wrong", f"198.51.100.{i}").outcome is Outcome.WRONG
-    verdict = p.check_token(TOKEN, "203.0.113.5")
-    assert verdict.outcome is Outcome.RATE_LIMITED and verdict.retry_after_s == pytest.approx(30.0)
-    assert p.check_session(tablet)  # the paired tablet keeps its data
-    clock.t += 30.0
+    for i in range(2000):  # rotating addresses, wrong tokens as fast as they come
+        assert p.check_token("wrong-wrong-wrong-wrong-wrong", f"198.51.{i // 256}.{i % 256}").outcome is Outcome.WRONG
     assert p.check_token(TOKEN, "203.0.113.5").ok
+    assert p.check_session(tablet)  # the paired tablet keeps its data
 
 
 def test_an_ipv6_guesser_counts_as_its_64() -> None:
@@ -215,12 +219,13 @@ def test_an_ipv6_guesser_counts_as_its_64() -> None:
     p = Pairing(TOKEN, clock=Clock(), max_failures_per_peer=3)
     for i in range(3):
         p.check_token("wrong-wrong-wrong-wrong-wrong", f"2001:db8:1:2::{i + 1:x}")
-    assert p.check_token(TOKEN, "2001:db8:1:2::abcd").outcome is Outcome.RATE_LIMITED
-    assert p.check_token(TOKEN, "2001:db8:1:9::1").ok
+    assert p.check_token("wrong-wrong-wrong-wrong-wrong", "2001:db8:1:2::abcd").outcome is Outcome.RATE_LIMITED
+    assert p.check_token("wrong-wrong-wrong-wrong-wrong", "2001:db8:1:9::1").outcome is Outcome.WRONG
+    assert p.check_token(TOKEN, "2001:db8:1:2::abcd").ok
 
 
 def test_the_memory_of_peers_is_bounded() -> None:
-    p = Pairing(TOKEN, clock=Clock(), max_failures_global=10**9, max_peers=256)
+    p = Pairing(TOKEN, clock=Clock(), max_peers=256)
     for i in range(5000):
         p.check_token("wrong-wrong-wrong-wrong-wrong", f"10.{i // 65536}.{i // 256 % 256}.{i % 256}")
     assert p.peers_remembered == 256

@@ -9,9 +9,9 @@ script, Lichtblick) presents the token itself on each connection (:meth:`Pairing
 
 * Tokens compare in constant time: SHA-256 digests of the presented and the real token through
   :func:`hmac.compare_digest`, so neither the content nor the length of the real one leaks.
-* Wrong tokens are rate-limited per peer and in total over a sliding window; while a peer is held
-  off, even the right token is refused without being compared, so guessing cannot go faster than
-  the limit. Each wrong token is logged with the peer's address (``logging``, logger
+* Wrong tokens are rate-limited per peer, with back-off; the right token is never refused, so no
+  stranger can lock the team out (a token of 128 bits and more cannot be guessed at any rate).
+  Each wrong token is logged with the peer's address (``logging``, logger
   ``npts_roll.dashboard.pairing``, or a callback). The memory of peers is bounded.
 * Sessions are random cookie values, kept as digests, bounded in number, ending ``session_ttl_s``
   after they were opened. :meth:`Pairing.rotate` revokes every session and the old token.
@@ -37,7 +37,6 @@ import time
 from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from http.cookies import CookieError, SimpleCookie
 from pathlib import Path
 from typing import Final
 from urllib.parse import parse_qs, quote, urlsplit, urlunsplit
@@ -61,6 +60,8 @@ TOKEN_ALPHABET: Final = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrs
 #: host, path ``/`` (RFC 6265bis sec. 4.1.3.2): no other site or plain-HTTP page can plant one.
 COOKIE_SECURE: Final = "__Host-npts_roll_session"
 COOKIE_PLAIN: Final = "npts_roll_session"
+#: A longer ``Cookie`` header is not read (browsers send at most a few kB for one host).
+MAX_COOKIE_HEADER_CHARS: Final = 8192
 
 
 class PairingError(NptsRollError):
@@ -191,6 +192,16 @@ class Verdict:
         return self.outcome is Outcome.OK
 
 
+@dataclass
+class _PeerRecord:
+    """One peer's recent wrong tokens, its hold-off (clock time) and how many it has earned."""
+
+    times: deque[float]
+    held_until: float = -float("inf")
+    hold_offs: int = 0
+    hold_logged: bool = True
+
+
 #: ``on_failure(peer, outcome, failures_in_window)``, called for each refused token.
 FailureHook = Callable[[str, Outcome, int], None]
 
@@ -198,22 +209,28 @@ FailureHook = Callable[[str, Outcome, int], None]
 class Pairing:
     """The pairing token and the sessions it opened, with rate limits on wrong tokens.
 
-    ``max_failures_per_peer`` wrong tokens within ``window_s`` hold that peer off until the oldest
-    of them is ``window_s`` old; ``max_failures_global`` from all peers together hold off every
-    peer the same way (a guesser with many addresses). Sessions already open are not affected: a
-    paired tablet keeps its data while someone hammers the port. At most ``max_peers`` peers are
+    Limits are per peer, and nothing one peer does refuses another's right token: a stranger on
+    the vehicle network, or a guesser with many addresses, cannot lock the team out.
+    ``max_failures_per_peer`` wrong tokens within ``window_s`` hold that peer off for
+    ``hold_off_s``, doubled at each hold-off that follows within the peer's memory (back-off),
+    up to ``max_hold_off_s``; while held off its wrong tokens are answered "rate limited" and
+    logged once. The right token is always compared and always let in: with 128 bits and more a
+    token cannot be guessed at any rate, so the limit is there to keep the log, the CPU and an
+    operator's attention bounded, not to guard the token. At most ``max_peers`` peers are
     remembered (the least recent is forgotten first) and ``max_sessions`` sessions are open (the
     oldest closes first). Thread safe.
     """
 
     def __init__(self, token: str, *, session_ttl_s: float = 12 * 3600.0, clock: Callable[[], float] = time.monotonic,
-                 max_failures_per_peer: int = 10, window_s: float = 60.0, max_failures_global: int = 100,
-                 max_peers: int = 4096, max_sessions: int = 64, on_failure: FailureHook | None = None) -> None:
-        for name, value in (("session_ttl_s", session_ttl_s), ("window_s", window_s)):
+                 max_failures_per_peer: int = 10, window_s: float = 60.0, hold_off_s: float = 60.0,
+                 max_hold_off_s: float = 900.0, max_peers: int = 4096, max_sessions: int = 64,
+                 on_failure: FailureHook | None = None) -> None:
+        for name, value in (("session_ttl_s", session_ttl_s), ("window_s", window_s), ("hold_off_s", hold_off_s)):
             if not value > 0:
                 raise PairingError(f"{name} must be positive, not {value}")
-        for name, count in (("max_failures_per_peer", max_failures_per_peer),
-                            ("max_failures_global", max_failures_global), ("max_peers", max_peers),
+        if not max_hold_off_s >= hold_off_s:
+            raise PairingError(f"max_hold_off_s ({max_hold_off_s}) must be at least hold_off_s ({hold_off_s})")
+        for name, count in (("max_failures_per_peer", max_failures_per_peer), ("max_peers", max_peers),
                             ("max_sessions", max_sessions)):
             if count < 1:
                 raise PairingError(f"{name} must be at least 1, not {count}")
@@ -222,16 +239,14 @@ class Pairing:
         self._clock = clock
         self.max_failures_per_peer = max_failures_per_peer
         self.window_s = float(window_s)
-        self.max_failures_global = max_failures_global
+        self.hold_off_s = float(hold_off_s)
+        self.max_hold_off_s = float(max_hold_off_s)
         self.max_peers = max_peers
         self.max_sessions = max_sessions
         self._on_failure = on_failure
         self._lock = threading.Lock()
-        #: peer key -> times of its recent wrong tokens (at most max_failures_per_peer).
-        self._failures: OrderedDict[str, deque[float]] = OrderedDict()
-        self._global: deque[float] = deque(maxlen=max_failures_global)
-        #: peer key -> time until which its held-off attempts are not logged again.
-        self._quiet_until: dict[str, float] = {}
+        #: peer key -> its recent wrong tokens and hold-off.
+        self._peers: OrderedDict[str, _PeerRecord] = OrderedDict()
         #: digest of a session value -> its end (clock time); insertion order is age.
         self._sessions: OrderedDict[bytes, float] = OrderedDict()
         #: Counters for diagnostics.
@@ -240,46 +255,43 @@ class Pairing:
 
     # -- tokens ---------------------------------------------------------------------------
 
-    def _held_off(self, times: deque[float], limit: int, now: float) -> float:
-        """Seconds until a window holding ``limit`` failures frees one (0 when not full)."""
-        while times and times[0] <= now - self.window_s:
-            times.popleft()
-        return times[0] + self.window_s - now if len(times) >= limit else 0.0
-
     def check_token(self, presented: str | None, peer: str) -> Verdict:
         """Whether ``presented`` is the pairing token, for a client at address ``peer``."""
         key = peer_key(peer)
+        good = (presented is not None and len(presented) <= MAX_TOKEN_CHARS
+                and hmac.compare_digest(_digest(presented), self._digest))
         with self._lock:
             now = self._clock()
-            times = self._failures.get(key)
-            wait = max(self._held_off(times, self.max_failures_per_peer, now) if times is not None else 0.0,
-                       self._held_off(self._global, self.max_failures_global, now))
-            if wait > 0:
-                self.rate_limited_count += 1
-                verdict = Verdict(Outcome.RATE_LIMITED, wait)
-                loud = now >= self._quiet_until.get(key, -float("inf"))
-                if loud:
-                    # Once per hold-off per peer: a flood of attempts must not become a flood of log lines.
-                    self._quiet_until[key] = now + wait
-                    if len(self._quiet_until) > self.max_peers:
-                        self._quiet_until.pop(next(iter(self._quiet_until)))
-                count = len(times) if times is not None else 0
+            record = self._peers.get(key)
+            if good:
+                if record is not None and record.held_until <= now:
+                    del self._peers[key]  # a peer that pairs starts afresh (unless still held off)
+                return Verdict(Outcome.OK)
+            if record is None:
+                record = _PeerRecord(deque(maxlen=self.max_failures_per_peer))
+                self._peers[key] = record
+                while len(self._peers) > self.max_peers:
+                    self._peers.popitem(last=False)
             else:
-                good = (presented is not None and len(presented) <= MAX_TOKEN_CHARS
-                        and hmac.compare_digest(_digest(presented), self._digest))
-                if good:
-                    return Verdict(Outcome.OK)
+                self._peers.move_to_end(key)
+            if record.held_until > now:
+                self.rate_limited_count += 1
+                verdict = Verdict(Outcome.RATE_LIMITED, record.held_until - now)
+                loud, count = not record.hold_logged, len(record.times)
+                record.hold_logged = True
+            else:
                 self.wrong_count += 1
-                if times is None:
-                    times = deque(maxlen=self.max_failures_per_peer)
-                    self._failures[key] = times
-                    while len(self._failures) > self.max_peers:
-                        self._failures.popitem(last=False)
-                else:
-                    self._failures.move_to_end(key)
+                times = record.times
+                while times and times[0] <= now - self.window_s:
+                    times.popleft()
                 times.append(now)
-                self._global.append(now)
                 verdict, loud, count = Verdict(Outcome.WRONG), True, len(times)
+                if count >= self.max_failures_per_peer:
+                    hold = min(self.max_hold_off_s, self.hold_off_s * 2.0 ** record.hold_offs)
+                    record.hold_offs += 1
+                    record.held_until = now + hold
+                    record.hold_logged = False
+                    times.clear()
         if loud:
             self._report(peer, verdict, count)
         return verdict
@@ -290,8 +302,8 @@ class Pairing:
         if verdict.outcome is Outcome.WRONG:
             log.warning("wrong pairing token from %s (%d in the last %.0f s)", peer, count, self.window_s)
         else:
-            log.warning("pairing attempts from %s held off for %.0f s (too many wrong tokens); further attempts "
-                        "in that time are refused without a log line", peer, verdict.retry_after_s)
+            log.warning("wrong pairing tokens from %s held off for %.0f s (too many); further wrong ones in that "
+                        "time are refused without a log line (the right token is let in)", peer, verdict.retry_after_s)
 
     def rotate(self, new_token: str) -> None:
         """Make ``new_token`` the pairing token: the old one and every session stop working."""
@@ -338,7 +350,7 @@ class Pairing:
     def peers_remembered(self) -> int:
         """Peers whose wrong tokens are remembered (at most ``max_peers``)."""
         with self._lock:
-            return len(self._failures)
+            return len(self._peers)
 
     @property
     def sessions_open(self) -> int:
@@ -366,16 +378,27 @@ class Pairing:
 
 def session_from_cookies(cookie_header: str | None, *, secure: bool = True) -> str | None:
     """The session value in a request's ``Cookie`` header (the name :meth:`Pairing.cookie_header`
-    used for ``secure``), or ``None``."""
-    if not cookie_header:
+    used for ``secure``), or ``None``.
+
+    A strict parser in one pass over at most :data:`MAX_COOKIE_HEADER_CHARS` characters: the
+    header is ``name=value`` pairs split at ``;`` (RFC 6265 sec. 4.2.1), and only a value of the
+    session's own alphabet (URL-safe, at most :data:`MAX_TOKEN_CHARS`) counts; quotes and
+    escapes are not undone. The standard library's ``http.cookies`` is not used: its unquoting
+    takes time quadratic in a value of escaped quotes (CVE-2024-7592; 1.8 s for 16 KB on Python
+    3.11.7), on the server's loop, before any credential is checked. A longer header holds no
+    session (a browser's cookies for one host stay far below it).
+    """
+    if not cookie_header or len(cookie_header) > MAX_COOKIE_HEADER_CHARS:
         return None
-    jar: SimpleCookie = SimpleCookie()
-    try:
-        jar.load(cookie_header)
-    except CookieError:
-        return None
-    morsel = jar.get(COOKIE_SECURE if secure else COOKIE_PLAIN)
-    return morsel.value if morsel is not None else None
+    wanted = COOKIE_SECURE if secure else COOKIE_PLAIN
+    for pair in cookie_header.split(";"):
+        name, eq, value = pair.partition("=")
+        if not eq or name.strip(" \t") != wanted:
+            continue
+        value = value.strip(" \t")
+        if 0 < len(value) <= MAX_TOKEN_CHARS and not set(value) - TOKEN_ALPHABET:
+            return value
+    return None
 
 
 def presented_token(target: str, authorization: str | None = None) -> str | None:

@@ -1,0 +1,230 @@
+"""The paired link under attack: a paired client keeps its stream while an unpaired peer attacks.
+
+Network mode on loopback (TLS by a local CA made into ``tmp_path``, a pairing token). A paired
+WebSocket client (``websockets``) reads a stream the test logs at :data:`RATE_HZ`; an attacker
+with raw sockets tries what the vehicle network allows a stranger: handshakes with kilobytes of
+escaped ``Cookie`` (quadratic in Python 3.11's ``http.cookies``, CVE-2024-7592), wrong tokens
+from many addresses of 127.0.0.0/8. Every loop is bounded in count and time.
+"""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import json
+import os
+import socket
+import ssl
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from websockets.sync.client import ClientConnection, connect
+
+from npts_roll.dashboard import pairing, tls
+from npts_roll.dashboard.pairing import Pairing
+from npts_roll.dashboard.server import Dashboard, Link
+from npts_roll.io import topics
+
+NS = "/amb_att"
+STATE_TOPIC = f"{NS}/npts/state"
+HOSTS = ["127.0.0.1", "localhost"]
+#: Messages a second the test logs on the paired client's channel: well within what one client
+#: takes on this machine under load, so a second below half of it is the attack's doing.
+RATE_HZ = 200
+#: A Cookie of escaped quotes: 8 kB just under the cap, the size that costs http.cookies 0.37 s.
+EVIL_COOKIE = 'a="' + '\\"' * 3990 + '"'
+
+
+@dataclass
+class Paired:
+    d: Dashboard
+    token: str
+    client_ssl: ssl.SSLContext
+    lines: list[str]
+
+
+@pytest.fixture
+def paired(tmp_path: Path) -> Iterator[Paired]:
+    material = tls.local_tls(tmp_path / "state", HOSTS)
+    assert material.ca_cert_path is not None
+    token = pairing.new_token()
+    lines: list[str] = []
+    link = Link(hosts=tuple(HOSTS), ssl_context=tls.server_ssl_context(material), pairing=Pairing(token),
+                client_timeout_s=5.0)
+    d = Dashboard(namespace=NS, host="127.0.0.1", port=0, foxglove_port=0, link=link, log=lines.append)
+    d.start()
+    try:
+        yield Paired(d, token, ssl.create_default_context(cafile=material.ca_cert_path), lines)
+    finally:
+        d.stop()
+
+
+def wss(p: Paired, query: str = "", timeout_s: float = 10.0) -> ClientConnection:
+    return connect(f"wss://127.0.0.1:{p.d.foxglove_port}/{query}", ssl=p.client_ssl,
+                   subprotocols=["foxglove.websocket.v1"], open_timeout=timeout_s)  # type: ignore[list-item]
+
+
+def subscribe_state(p: Paired, ws: ClientConnection) -> None:
+    deadline = time.monotonic() + 20
+    while True:
+        frame = ws.recv(timeout=max(0.1, deadline - time.monotonic()))
+        if isinstance(frame, str) and json.loads(frame)["op"] == "advertise":
+            channel = next(c["id"] for c in json.loads(frame)["channels"] if c["topic"] == STATE_TOPIC)
+            break
+    ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": channel}]}))
+    while STATE_TOPIC not in p.d.wanted_topics():
+        assert time.monotonic() < deadline, "the subscription did not arrive"
+        time.sleep(0.02)
+
+
+@dataclass
+class Stream:
+    per_second: list[int]
+
+
+@contextlib.contextmanager
+def paired_stream(p: Paired, seconds: float) -> Iterator[Stream]:
+    """A paired client reading the state topic while the test logs it at RATE_HZ for ``seconds``;
+    on exit, the messages it received in each whole second."""
+    stream = Stream([])
+    with contextlib.ExitStack() as stack:
+        ws = stack.enter_context(wss(p, f"?token={p.token}"))
+        subscribe_state(p, ws)
+        yield from _stream(p, ws, seconds, stream)
+
+
+def _stream(p: Paired, ws: ClientConnection, seconds: float, stream: Stream) -> Iterator[Stream]:
+    stop = threading.Event()
+    arrivals: list[float] = []
+
+    def produce() -> None:
+        t0 = time.monotonic()
+        n = 0
+        while not stop.is_set() and time.monotonic() - t0 < seconds + 5:
+            n += 1
+            p.d.on_message(STATE_TOPIC, topics.JOINT_STATE_TYPE, b"\x00\x01\x00\x00" + n.to_bytes(8, "little"), n)
+            delay = t0 + n / RATE_HZ - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+
+    def consume() -> None:
+        with contextlib.suppress(Exception):
+            while not stop.is_set():
+                frame = ws.recv(timeout=1.0)
+                if isinstance(frame, bytes):
+                    arrivals.append(time.monotonic())
+
+    threads = [threading.Thread(target=produce, daemon=True), threading.Thread(target=consume, daemon=True)]
+    start = time.monotonic()
+    for t in threads:
+        t.start()
+    try:
+        yield stream
+    finally:
+        remaining = start + seconds - time.monotonic()
+        if remaining > 0:
+            time.sleep(remaining)
+        stop.set()
+        for t in threads:
+            t.join(timeout=10)
+    stream.per_second[:] = [sum(1 for a in arrivals if start + i <= a < start + i + 1) for i in range(int(seconds))]
+
+
+def raw_tls(p: Paired, port: int, request: bytes, source: str = "127.0.0.1", timeout_s: float = 10.0) -> bytes:
+    """One request over a fresh TLS connection from ``source``; the answer's first bytes."""
+    with (socket.create_connection(("127.0.0.1", port), timeout=timeout_s, source_address=(source, 0)) as sock,
+          p.client_ssl.wrap_socket(sock, server_hostname="127.0.0.1") as tls_sock):
+        tls_sock.sendall(request)
+        with contextlib.suppress(OSError):
+            return tls_sock.recv(200)
+    return b""
+
+
+def ws_request(query: str, headers: str = "") -> bytes:
+    key = base64.b64encode(os.urandom(16)).decode()
+    return (f"GET /{query} HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+            f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
+            f"Sec-WebSocket-Protocol: foxglove.websocket.v1\r\n{headers}\r\n").encode()
+
+
+def attack(period_s: float, seconds: float, one: Callable[[int], object], in_flight: int = 16) -> threading.Thread:
+    """Call ``one(i)`` every ``period_s`` for ``seconds``, each in a thread of its own (at most
+    ``in_flight`` at once), as an attacker who does not wait for answers."""
+    slots = threading.BoundedSemaphore(in_flight)
+
+    def attempt(i: int) -> None:
+        try:
+            with contextlib.suppress(OSError):
+                one(i)
+        finally:
+            slots.release()
+
+    def run() -> None:
+        t0 = time.monotonic()
+        workers = []
+        i = 0
+        while time.monotonic() - t0 < seconds and i < 10_000:
+            if slots.acquire(timeout=max(0.0, t0 + seconds - time.monotonic())):
+                workers.append(threading.Thread(target=attempt, args=(i,), daemon=True))
+                workers[-1].start()
+            i += 1
+            time.sleep(max(0.0, t0 + i * period_s - time.monotonic()))
+        for w in workers:
+            w.join(timeout=15)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread
+
+
+def check_kept(stream: Stream) -> None:
+    rates = stream.per_second[1:]  # the first second holds the start-up
+    assert rates and min(rates) >= 0.5 * RATE_HZ and sum(rates) >= 0.9 * RATE_HZ * len(rates), stream.per_second
+
+
+def test_handshakes_with_kilobytes_of_escaped_cookie_leave_the_paired_stream_and_a_new_client_on_time(
+        paired: Paired) -> None:
+    seconds = 6.0
+    with paired_stream(paired, seconds) as stream:
+        ws_attack = attack(0.05, seconds - 1, lambda i: raw_tls(
+            paired, paired.d.foxglove_port, ws_request("", f"Cookie: {EVIL_COOKIE}\r\n")))
+        page_attack = attack(0.1, seconds - 1, lambda i: raw_tls(
+            paired, paired.d.port, f"GET /config.json HTTP/1.1\r\nHost: 127.0.0.1\r\nCookie: {EVIL_COOKIE}"
+            f"{'; b=' + chr(34) + chr(92) * 2 * 6000 + chr(34)}\r\n\r\n".encode()))
+        time.sleep(2.0)
+        t0 = time.monotonic()
+        with wss(paired, f"?token={paired.token}", timeout_s=5.0) as newcomer:
+            assert json.loads(newcomer.recv(timeout=5.0))["op"] == "serverInfo"
+        joined_s = time.monotonic() - t0
+        ws_attack.join(timeout=15)
+        page_attack.join(timeout=15)
+    check_kept(stream)
+    assert joined_s < 1.0, joined_s
+    # The attacker got its 401s, and no data.
+    assert b" 401 " in raw_tls(paired, paired.d.foxglove_port, ws_request("", f"Cookie: {EVIL_COOKIE}\r\n"))
+
+
+def test_wrong_tokens_from_rotating_addresses_lock_no_one_out(paired: Paired) -> None:
+    answers: list[bytes] = []
+
+    def guess(i: int) -> None:
+        source = f"127.0.{1 + i // 250}.{1 + i % 250}"
+        answers.append(raw_tls(paired, paired.d.foxglove_port, ws_request(f"?token=wrong{i:05d}" + "x" * 30),
+                               source=source)[:12])
+
+    guesser = attack(0.01, 4.0, guess)
+    guesser.join(timeout=40)
+    assert len(answers) >= 50 and all(a.startswith(b"HTTP/1.1 401") for a in answers), answers[:5]
+    # The right token, on the WebSocket and on POST /pair, from a fresh address and from the
+    # guesser's own first one.
+    for source in ("127.0.0.1", "127.0.1.1"):
+        ok = raw_tls(paired, paired.d.foxglove_port, ws_request(f"?token={paired.token}"), source=source)
+        assert ok.startswith(b"HTTP/1.1 101"), ok
+        body = paired.token.encode()
+        pair = raw_tls(paired, paired.d.port, b"POST /pair HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: "
+                       + str(len(body)).encode() + b"\r\n\r\n" + body, source=source)
+        assert pair.startswith(b"HTTP/1.1 204") or pair.startswith(b"HTTP/1.0 204"), pair

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import base64
 import contextlib
+import http.client
 import json
 import os
 import socket
@@ -22,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
 from npts_roll.dashboard import pairing, tls
@@ -228,3 +230,129 @@ def test_wrong_tokens_from_rotating_addresses_lock_no_one_out(paired: Paired) ->
         pair = raw_tls(paired, paired.d.port, b"POST /pair HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: "
                        + str(len(body)).encode() + b"\r\n\r\n" + body, source=source)
         assert pair.startswith(b"HTTP/1.1 204") or pair.startswith(b"HTTP/1.0 204"), pair
+
+
+# --- revocation that cuts ------------------------------------------------------------------------
+
+
+def pair_device(p: Paired, name: str) -> str:
+    """POST /pair as the page does, naming the device; the session cookie ``name=value``."""
+    conn = http.client.HTTPSConnection("127.0.0.1", p.d.port, timeout=10, context=p.client_ssl)
+    conn.request("POST", "/pair", body=p.token.encode(), headers={"X-Npts-Roll-Device": name})
+    answer = conn.getresponse()
+    assert answer.status == 204, answer.status
+    return answer.getheader("Set-Cookie", "").split(";")[0]
+
+
+def last_data_after(p: Paired, ws: ClientConnection, cut: Callable[[], object], seconds: float = 3.0) -> tuple[
+        float | None, bool]:
+    """Log data at RATE_HZ; call ``cut()`` after 1 s; (seconds from the cut to the last data frame
+    ``ws`` received, or None if none came after it; whether ``ws`` was closed within ``seconds``)."""
+    stop = threading.Event()
+
+    def produce() -> None:
+        n = 0
+        while not stop.is_set() and n < 10 * RATE_HZ:
+            n += 1
+            p.d.on_message(STATE_TOPIC, topics.JOINT_STATE_TYPE, b"\x00\x01\x00\x00" + n.to_bytes(8, "little"), n)
+            time.sleep(1 / RATE_HZ)
+
+    producer = threading.Thread(target=produce, daemon=True)
+    producer.start()
+    got_before = 0
+    t_cut = None
+    last = None
+    closed = False
+    t0 = time.monotonic()
+    try:
+        while time.monotonic() - t0 < 1.0 + seconds:
+            if t_cut is None and time.monotonic() - t0 >= 1.0:
+                cut()
+                t_cut = time.monotonic()
+            try:
+                frame = ws.recv(timeout=0.1)
+            except TimeoutError:
+                continue
+            except ConnectionClosed:  # by the server
+                closed = True
+                break
+            if isinstance(frame, bytes):
+                if t_cut is None:
+                    got_before += 1
+                else:
+                    last = time.monotonic() - t_cut
+    finally:
+        stop.set()
+        producer.join(timeout=10)
+    assert got_before > 0.5 * RATE_HZ, got_before  # it was streaming before the cut
+    return last, closed
+
+
+def test_a_rotation_cuts_live_connections_of_the_old_token_and_its_sessions_within_a_second(paired: Paired) -> None:
+    cookie = pair_device(paired, "tablet A")
+    with wss(paired, f"?token={paired.token}") as by_token, connect(
+            f"wss://127.0.0.1:{paired.d.foxglove_port}/", ssl=paired.client_ssl,
+            subprotocols=["foxglove.websocket.v1"], additional_headers={"Cookie": cookie},  # type: ignore[list-item]
+            open_timeout=10) as by_session:
+        subscribe_state(paired, by_token)
+        subscribe_state(paired, by_session)
+        assert paired.d.link.pairing is not None
+        last, closed = last_data_after(paired, by_token, lambda: paired.d.link.pairing.rotate(pairing.new_token()))
+        assert closed and (last is None or last < 1.0), (last, closed)
+        with pytest.raises(ConnectionClosed):  # the session's connection is closed too
+            deadline = time.monotonic() + 3
+            while time.monotonic() < deadline:
+                with contextlib.suppress(TimeoutError):
+                    by_session.recv(timeout=0.5)
+    assert paired.d.diagnostics()["clients"] == [] and paired.d.diagnostics()["sessions"] == []
+    assert any("credential was revoked" in line for line in paired.lines), paired.lines
+
+
+def test_a_per_device_revoke_cuts_that_device_only_and_the_sessions_are_listed_by_name(paired: Paired) -> None:
+    cookies = {name: pair_device(paired, name) for name in ("tablet A", "tablet B\x1b[2J")}
+    sessions = paired.d.diagnostics()["sessions"]
+    assert [s["device"] for s in sessions] == ["tablet A", "tablet B[2J"]  # no escape byte kept
+    assert any("paired 'tablet A'" in line for line in paired.lines)
+
+    def ws_of(cookie: str) -> ClientConnection:
+        return connect(f"wss://127.0.0.1:{paired.d.foxglove_port}/", ssl=paired.client_ssl,
+                       subprotocols=["foxglove.websocket.v1"], additional_headers={"Cookie": cookie},  # type: ignore[list-item]
+                       open_timeout=10)
+
+    with ws_of(cookies["tablet A"]) as a, ws_of(cookies["tablet B\x1b[2J"]) as b:
+        subscribe_state(paired, a)
+        subscribe_state(paired, b)
+        assert {c["device"] for c in paired.d.diagnostics()["clients"]} == {"tablet A", "tablet B[2J"}
+        last, closed = last_data_after(paired, a, lambda: paired.d.revoke(sessions[0]["id"]))
+        assert closed and (last is None or last < 1.0), (last, closed)
+        b.send(json.dumps({"op": "unsubscribe", "subscriptionIds": [999]}))
+        deadline = time.monotonic() + 5
+        while isinstance(frame := b.recv(timeout=max(0.1, deadline - time.monotonic())), bytes):
+            pass  # data still queued for B
+        assert json.loads(frame)["op"] == "status"  # B is still served
+        assert [c["device"] for c in paired.d.diagnostics()["clients"]] == ["tablet B[2J"]
+    assert [s["device"] for s in paired.d.diagnostics()["sessions"]] == ["tablet B[2J"]
+    conn = http.client.HTTPSConnection("127.0.0.1", paired.d.port, timeout=10, context=paired.client_ssl)
+    conn.request("GET", "/config.json", headers={"Cookie": cookies["tablet A"]})
+    assert conn.getresponse().status == 401
+
+
+def test_a_session_that_ends_closes_its_live_connection(tmp_path: Path) -> None:
+    material = tls.local_tls(tmp_path / "state", HOSTS)
+    assert material.ca_cert_path is not None
+    token = pairing.new_token()
+    link = Link(hosts=tuple(HOSTS), ssl_context=tls.server_ssl_context(material),
+                pairing=Pairing(token, session_ttl_s=2.0), client_timeout_s=5.0)
+    lines: list[str] = []
+    with Dashboard(namespace=NS, host="127.0.0.1", port=0, foxglove_port=0, link=link, log=lines.append) as d:
+        p = Paired(d, token, ssl.create_default_context(cafile=material.ca_cert_path), lines)
+        cookie = pair_device(p, "tablet")
+        t_paired = time.monotonic()
+        with connect(f"wss://127.0.0.1:{d.foxglove_port}/", ssl=p.client_ssl, subprotocols=["foxglove.websocket.v1"],
+                     additional_headers={"Cookie": cookie}, open_timeout=10) as ws:  # type: ignore[list-item]
+            with pytest.raises(ConnectionClosed):  # by the server, when the session ends
+                while time.monotonic() - t_paired < 10:
+                    with contextlib.suppress(TimeoutError):
+                        ws.recv(timeout=0.5)
+            ended_after = time.monotonic() - t_paired
+    assert 2.0 <= ended_after < 3.5, ended_after

@@ -45,11 +45,20 @@ class Refusal:
     reason: str
 
 
+def _always() -> bool:
+    return True
+
+
 @dataclass(frozen=True)
 class Admitted:
-    """A request let in, and on what ground: ``loopback``, ``session``, ``token`` or ``insecure``."""
+    """A request let in, and on what ground: ``loopback``, ``session``, ``token`` or ``insecure``;
+    ``still_valid()`` turns False when that credential is revoked or ends (a server closes the
+    connection then); ``device``/``session_id``: the paired device of a session."""
 
     credential: str
+    still_valid: Callable[[], bool] = _always
+    device: str = ""
+    session_id: str = ""
 
 
 def host_name(text: str) -> str | None:
@@ -127,6 +136,10 @@ class Gate:
         key = origin_key(origin)
         return key is not None and (key in self.extra_origins or key in self.page_origins())
 
+    def say(self, line: str) -> None:
+        """One line on the dashboard's console."""
+        self._log(line)
+
     def refuse(self, peer: str, what: str, refusal: Refusal) -> Refusal:
         """Log a refusal, once per peer address and status every LOG_EVERY_S (a flood of bad
         requests must not become a flood of log lines)."""
@@ -170,15 +183,17 @@ class Gate:
         """A client's credential in network mode: its session cookie, else its token."""
         if self.pairing is None:
             return Admitted("insecure" if self.insecure else "loopback")
-        session, token = self.presented(headers, target)
-        if session is not None and self.pairing.check_session(session):
-            return Admitted("session")
+        session_value, token = self.presented(headers, target)
+        session = self.pairing.session_of(session_value)
+        if session is not None:
+            return Admitted("session", self.pairing.session_check(session.id), session.name, session.id)
         if token is None:
             return self.refuse(peer, what, Refusal(HTTPStatus.UNAUTHORIZED, "no session cookie and no token "
                                                    "(pair this device first)"))
+        still_valid = self.pairing.token_check()  # the token as it is before the check
         verdict = self.pairing.check_token(token, peer_ip(peer))
         if verdict.ok:
-            return Admitted("token")
+            return Admitted("token", still_valid)
         # The pairing logs wrong tokens itself, once per hold-off when rate-limited.
         if verdict.outcome is Outcome.RATE_LIMITED:
             return Refusal(HTTPStatus.TOO_MANY_REQUESTS, f"too many wrong tokens: wait {verdict.retry_after_s:.0f} s")

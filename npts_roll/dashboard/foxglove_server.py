@@ -97,19 +97,33 @@ class Channel:
                 "schema": self.schema, "schemaEncoding": self.schema_encoding}
 
 
+@dataclass(frozen=True)
+class Admission:
+    """What a client was let in on: its credential's name (``session``, ``token``, ...), a
+    check that turns False when the credential is revoked or ends, and the paired device."""
+
+    credential: str
+    still_valid: Callable[[], bool]
+    device: str = ""
+    session_id: str = ""
+
+
 #: (request headers, request target, peer "host:port") -> a refusal (status, reason) or the
-#: credential the client was admitted on.
-Admit = Callable[[Headers, str, str], "tuple[HTTPStatus, str] | str"]
+#: admission of the client.
+Admit = Callable[[Headers, str, str], "tuple[HTTPStatus, str] | Admission"]
+#: How often the credential of every live connection is checked [s] (a revocation also checks at once).
+REVALIDATE_S: Final = 0.2
 
 
 class _Client:
     """One connection's queues, subscriptions and counters."""
 
-    def __init__(self, ws: ServerConnection, peer: str, credential: str, loop: asyncio.AbstractEventLoop,
+    def __init__(self, ws: ServerConnection, peer: str, admission: Admission, loop: asyncio.AbstractEventLoop,
                  queue_bytes: int) -> None:
         self.ws = ws
         self.peer = peer
-        self.credential = credential
+        self.admission = admission
+        self.credential = admission.credential
         self.since_s = time.time()
         self.subprotocol = str(ws.subprotocol)
         self._loop = loop
@@ -167,7 +181,8 @@ class _Client:
             queued = self._data_bytes
         return {"address": self.peer, "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self.since_s)),
                 "connected_s": round(time.time() - self.since_s, 1), "subprotocol": self.subprotocol,
-                "credential": self.credential, "subscriptions": len(self.subscriptions), "sent": self.sent,
+                "credential": self.credential, "device": self.admission.device,
+                "session": self.admission.session_id, "subscriptions": len(self.subscriptions), "sent": self.sent,
                 "dropped": self.dropped, "queued_bytes": queued}
 
 
@@ -246,8 +261,10 @@ class FoxgloveServer:
         self._stopping = asyncio.Event()
         started.set_result(None)
         watchdog = asyncio.create_task(self._watchdog())
+        revalidator = asyncio.create_task(self._revalidate_often())
         await self._stopping.wait()
         watchdog.cancel()
+        revalidator.cancel()
         server.close()
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(server.wait_closed(), 5)
@@ -278,7 +295,7 @@ class FoxgloveServer:
             self.refused += 1
             self._log(f"refused a WebSocket from {peer}: already {len(self._clients)} clients (--max-clients)")
             return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "too many clients\n")
-        connection.npts_credential = verdict  # type: ignore[attr-defined]
+        connection.npts_admission = verdict  # type: ignore[attr-defined]
         return None
 
     async def _handler(self, ws: ServerConnection) -> None:
@@ -286,7 +303,11 @@ class FoxgloveServer:
         if len(self._clients) >= self.max_clients:  # two handshakes that passed at once
             await ws.close(1013, "too many clients")
             return
-        client = _Client(ws, _peer(ws), getattr(ws, "npts_credential", "?"), self._loop, self._queue_bytes)
+        admission = getattr(ws, "npts_admission", None)
+        if not isinstance(admission, Admission) or not admission.still_valid():  # revoked during the handshake
+            ws.transport.abort()
+            return
+        client = _Client(ws, _peer(ws), admission, self._loop, self._queue_bytes)
         with self._clients_lock:
             self._clients[ws] = client
         writer = asyncio.create_task(self._writer(client))
@@ -323,6 +344,30 @@ class FoxgloveServer:
                     client.sent += 1
         except ConnectionClosed:
             pass
+
+    def revalidate(self) -> None:
+        """Close, at once, every connection whose credential no longer holds (a rotation, a
+        revoked session, an expired one); callable from any thread."""
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(self._cut_revoked)
+
+    def _cut_revoked(self) -> None:
+        for client in list(self._clients.values()):
+            if not client.closed and not client.admission.still_valid():
+                client.closed = True
+                # abort, not close: no byte queued for it is sent after the revocation.
+                client.ws.transport.abort()
+                self._log(f"closed the WebSocket of {client.peer} ({client.credential}"
+                          + (f" of {client.admission.device!r}" if client.admission.device else "")
+                          + "): its credential was revoked or ended")
+
+    async def _revalidate_often(self) -> None:
+        """Sessions end by the clock too: check every REVALIDATE_S."""
+        while True:
+            await asyncio.sleep(REVALIDATE_S)
+            self._cut_revoked()
 
     async def _watchdog(self) -> None:
         """Close clients that have not taken a frame for the client timeout."""

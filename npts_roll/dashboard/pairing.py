@@ -192,6 +192,27 @@ class Verdict:
         return self.outcome is Outcome.OK
 
 
+#: A device name is cut to this many characters.
+MAX_DEVICE_NAME_CHARS: Final = 40
+
+
+def device_name(text: str) -> str:
+    """A device's name as given at pairing, made safe to show and log: printable characters only
+    (no control or escape sequence, no line break), cut to :data:`MAX_DEVICE_NAME_CHARS`."""
+    return "".join(c for c in text[:4 * MAX_DEVICE_NAME_CHARS] if c.isprintable())[:MAX_DEVICE_NAME_CHARS].strip()
+
+
+@dataclass(frozen=True)
+class Session:
+    """One paired device: a public id (for lists and revocation), its name, when it paired
+    (wall clock, for people) and its end (the pairing's clock)."""
+
+    id: str
+    name: str
+    opened_s: float
+    end: float
+
+
 @dataclass
 class _PeerRecord:
     """One peer's recent wrong tokens, its hold-off (clock time) and how many it has earned."""
@@ -247,8 +268,12 @@ class Pairing:
         self._lock = threading.Lock()
         #: peer key -> its recent wrong tokens and hold-off.
         self._peers: OrderedDict[str, _PeerRecord] = OrderedDict()
-        #: digest of a session value -> its end (clock time); insertion order is age.
-        self._sessions: OrderedDict[bytes, float] = OrderedDict()
+        #: digest of a session value -> its device and end (clock time); insertion order is age.
+        self._sessions: OrderedDict[bytes, Session] = OrderedDict()
+        self._opened = 0
+        #: Incremented at each rotation: a connection admitted on the token holds the one it saw.
+        self.generation = 0
+        self._listeners: list[Callable[[], None]] = []
         #: Counters for diagnostics.
         self.wrong_count = 0
         self.rate_limited_count = 0
@@ -306,45 +331,98 @@ class Pairing:
                         "time are refused without a log line (the right token is let in)", peer, verdict.retry_after_s)
 
     def rotate(self, new_token: str) -> None:
-        """Make ``new_token`` the pairing token: the old one and every session stop working."""
+        """Make ``new_token`` the pairing token: the old one and every session stop working, and
+        the revocation listeners are told (the servers close the connections admitted on them)."""
         digest = _digest(check_token_text(new_token))
         with self._lock:
             self._digest = digest
+            self.generation += 1
             self._sessions.clear()
+        self._revoked()
+
+    def token_check(self) -> Callable[[], bool]:
+        """For a connection admitted on the token now: whether that token is still the pairing
+        token (False once it is rotated)."""
+        generation = self.generation
+        return lambda: self.generation == generation
+
+    def add_revocation_listener(self, listener: Callable[[], None]) -> None:
+        """``listener()`` is called after each rotation and revocation (from the caller's thread)."""
+        self._listeners.append(listener)
+
+    def _revoked(self) -> None:
+        for listener in list(self._listeners):
+            listener()
 
     # -- sessions -------------------------------------------------------------------------
 
-    def open_session(self) -> str:
-        """A new session: the cookie value to hand to a client that showed the right token."""
+    def open_session(self, name: str = "") -> str:
+        """A new session for a device (``name``, cut to :data:`MAX_DEVICE_NAME_CHARS` printable
+        characters; a made-up one when empty): the cookie value to hand to a client that showed
+        the right token."""
         value = secrets.token_urlsafe(TOKEN_BYTES)
         with self._lock:
             now = self._clock()
-            for digest, end in list(self._sessions.items()):
-                if end <= now:
+            for digest, session in list(self._sessions.items()):
+                if session.end <= now:
                     del self._sessions[digest]
             while len(self._sessions) >= self.max_sessions:
                 self._sessions.popitem(last=False)
-            self._sessions[_digest(value)] = now + self.session_ttl_s
+            self._opened += 1
+            session_id = secrets.token_hex(4)
+            label = device_name(name) or f"device {self._opened}"
+            self._sessions[_digest(value)] = Session(session_id, label, time.time(), now + self.session_ttl_s)
         return value
+
+    def session_of(self, value: str | None) -> Session | None:
+        """The open session of cookie value ``value`` (not expired, not revoked), else None."""
+        if not value or len(value) > MAX_TOKEN_CHARS:
+            return None
+        digest = _digest(value)
+        with self._lock:
+            session = self._sessions.get(digest)
+            if session is None:
+                return None
+            if self._clock() >= session.end:
+                del self._sessions[digest]
+                return None
+            return session
 
     def check_session(self, value: str | None) -> bool:
         """Whether ``value`` is an open session (not expired, not revoked)."""
-        if not value or len(value) > MAX_TOKEN_CHARS:
-            return False
-        digest = _digest(value)
+        return self.session_of(value) is not None
+
+    def session_check(self, session_id: str) -> Callable[[], bool]:
+        """For a connection admitted on a session: whether that session is still open."""
+        def open_now() -> bool:
+            now = self._clock()
+            with self._lock:
+                return any(s.id == session_id and s.end > now for s in self._sessions.values())
+        return open_now
+
+    def revoke(self, session_id: str) -> Session | None:
+        """End the session of id ``session_id`` (a lost tablet); the revoked session, or None."""
         with self._lock:
-            end = self._sessions.get(digest)
-            if end is None:
-                return False
-            if self._clock() >= end:
-                del self._sessions[digest]
-                return False
-            return True
+            digest = next((d for d, s in self._sessions.items() if s.id == session_id), None)
+            session = self._sessions.pop(digest) if digest is not None else None
+        if session is not None:
+            self._revoked()
+        return session
+
+    def sessions(self) -> list[dict[str, object]]:
+        """The open sessions, oldest first: id, device name, opened (UTC) and seconds left."""
+        now = self._clock()
+        with self._lock:
+            return [{"id": s.id, "device": s.name,
+                     "opened": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(s.opened_s)),
+                     "expires_in_s": round(s.end - now)} for s in self._sessions.values() if s.end > now]
 
     def close_session(self, value: str) -> None:
         """End one session (a page's "unpair")."""
         with self._lock:
-            self._sessions.pop(_digest(value), None)
+            session = self._sessions.pop(_digest(value), None)
+        if session is not None:
+            self._revoked()
 
     @property
     def peers_remembered(self) -> int:
@@ -356,7 +434,7 @@ class Pairing:
     def sessions_open(self) -> int:
         now = self._clock()
         with self._lock:
-            return sum(1 for end in self._sessions.values() if end > now)
+            return sum(1 for session in self._sessions.values() if session.end > now)
 
     def cookie_header(self, value: str, *, secure: bool = True) -> str:
         """The ``Set-Cookie`` header value for session ``value``: sent back on this host only

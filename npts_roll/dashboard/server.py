@@ -38,7 +38,7 @@ from typing import Any, Final
 from ..core.errors import NptsRollError, OutputError, ParameterError
 from ..io import topics
 from .access import Admitted, Gate
-from .foxglove_server import CLIENT_TIMEOUT_S, MAX_CLIENTS, SUBPROTOCOLS, Channel, FoxgloveServer
+from .foxglove_server import CLIENT_TIMEOUT_S, MAX_CLIENTS, SUBPROTOCOLS, Admission, Channel, FoxgloveServer
 from .pairing import Pairing
 from .views import JSON_CHANNELS, DashboardState, Published, Thresholds, ros2msg_schema, schema_of
 from .web import ACTION_HEADER, StaticServer
@@ -177,6 +177,9 @@ class Dashboard:
                                     if end_trip is not None else None)
         self._started_s = time.time()
         self._running = False
+        if self.link.pairing is not None:
+            # A rotation or a revoked session closes the live connections admitted on it at once.
+            self.link.pairing.add_revocation_listener(self._foxglove.revalidate)
 
     # --- lifetime --------------------------------------------------------------------------------
 
@@ -216,12 +219,12 @@ class Dashboard:
     def tls(self) -> bool:
         return self.link.ssl_context is not None
 
-    def _admit_ws(self, headers: Any, target: str, peer: str) -> tuple[HTTPStatus, str] | str:
+    def _admit_ws(self, headers: Any, target: str, peer: str) -> tuple[HTTPStatus, str] | Admission:
         refusal = self.gate.check_site(headers, peer, "a WebSocket")
         if refusal is None:
             verdict = self.gate.check_credential(headers, target, peer, "a WebSocket")
             if isinstance(verdict, Admitted):
-                return verdict.credential
+                return Admission(verdict.credential, verdict.still_valid, verdict.device, verdict.session_id)
             refusal = verdict
         return refusal.status, refusal.reason
 
@@ -281,9 +284,20 @@ class Dashboard:
                      "ca_fingerprint_sha256": self.link.ca_fingerprint_sha256,
                      "max_clients": self._foxglove.max_clients, "client_timeout_s": self._foxglove.client_timeout_s},
             "clients": self._foxglove.clients(),
+            "sessions": self.link.pairing.sessions() if self.link.pairing is not None else [],
             "refused_websockets": self._foxglove.refused,
             "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self._started_s)),
         }
+
+    def revoke(self, session_id: str) -> bool:
+        """End one paired device's session (its id as ``/diagnostics`` lists it); its live
+        connections are closed at once. False when no such session is open."""
+        if self.link.pairing is None:
+            return False
+        session = self.link.pairing.revoke(session_id)
+        if session is not None:
+            self._log(f"revoked the session {session.id} of device {session.name!r}")
+        return session is not None
 
     def raw_topics(self) -> Sequence[str]:
         return list(self._raw)

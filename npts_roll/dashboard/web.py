@@ -36,11 +36,14 @@ from urllib.parse import urlsplit
 
 from ..core.errors import OutputError
 from .access import Admitted, Gate, Refusal
+from .pairing import device_name
 
 #: A connection silent this long is closed [s].
 IDLE_TIMEOUT_S: Final = 10.0
 #: Largest body of ``POST /pair`` [bytes] (a token is 43 characters).
 MAX_PAIR_BODY: Final = 1024
+#: The header by which ``POST /pair`` may name the device (shown in /diagnostics and the console).
+DEVICE_HEADER: Final = "X-Npts-Roll-Device"
 #: The header an action's request must carry, with the action's name as its value.
 ACTION_HEADER: Final = "X-Npts-Roll-Action"
 
@@ -188,7 +191,12 @@ class StaticServer:
                 pairing = gate.pairing
                 assert pairing is not None  # gate.paired
                 self.send_response(HTTPStatus.NO_CONTENT)
-                self.send_header("Set-Cookie", pairing.cookie_header(pairing.open_session(), secure=tls))
+                name = device_name(self.headers.get(DEVICE_HEADER) or "") or f"a device at {self.client_address[0]}"
+                value = pairing.open_session(name)
+                session = pairing.session_of(value)
+                gate.say(f"paired {name!r} from {self._peer()}"
+                         + (f" (session {session.id}; revocable by that id)" if session is not None else ""))
+                self.send_header("Set-Cookie", pairing.cookie_header(value, secure=tls))
                 self.send_header("Cache-Control", "no-store")
                 self.end_headers()
 

@@ -111,19 +111,19 @@ def test_a_rebound_host_name_gets_403_and_nothing_else_over_http(dashboard: Dash
                                                                  capfd: pytest.CaptureFixture[str]) -> None:
     answer = raw_http(dashboard.port, b"GET " + path + b" HTTP/1.1\r\nHost: evil.example:" +
                       str(dashboard.port).encode() + b"\r\nConnection: close\r\n\r\n")
-    assert answer.startswith(b"HTTP/1.0 403"), answer[:100]
+    assert answer.startswith((b"HTTP/1.0 403", b"HTTP/1.1 403")), answer[:100]
     assert b"foxglove_port" not in answer and b"<html" not in answer and b"use strict" not in answer
     assert "refused GET" in capfd.readouterr().err
     # The same request under the dashboard's own name is answered.
     own = raw_http(dashboard.port, b"GET " + path + b" HTTP/1.1\r\nHost: localhost:" + str(dashboard.port).encode() +
                    b"\r\nConnection: close\r\n\r\n")
-    assert own.startswith(b"HTTP/1.0 200"), own[:100]
+    assert own.startswith((b"HTTP/1.0 200", b"HTTP/1.1 200")), own[:100]
 
 
 def test_no_host_or_a_malformed_one_is_refused(dashboard: Dashboard) -> None:
     for request in (b"GET /config.json HTTP/1.0\r\n\r\n", b"GET /config.json HTTP/1.1\r\nHost: 127.0.0.1:x\r\n\r\n",
                     b"GET /config.json HTTP/1.1\r\nHost: user@127.0.0.1\r\n\r\n"):
-        assert raw_http(dashboard.port, request).startswith(b"HTTP/1.0 403"), request
+        assert raw_http(dashboard.port, request).startswith((b"HTTP/1.0 403", b"HTTP/1.1 403")), request
 
 
 def test_a_fetch_from_another_origin_is_refused_and_the_pages_own_and_allowed_ones_are_not(
@@ -132,12 +132,12 @@ def test_a_fetch_from_another_origin_is_refused_and_the_pages_own_and_allowed_on
     base = b"GET /config.json HTTP/1.1\r\nHost: 127.0.0.1:" + str(port).encode() + b"\r\nConnection: close\r\n"
     for origin in (b"http://evil.example", b"http://127.0.0.1:1", b"https://127.0.0.1:" + str(port).encode(),
                    b"null", b"http://localhost.evil.example:" + str(port).encode()):
-        assert raw_http(port, base + b"Origin: " + origin + b"\r\n\r\n").startswith(b"HTTP/1.0 403"), origin
+        assert raw_http(port, base + b"Origin: " + origin + b"\r\n\r\n").startswith((b"HTTP/1.0 403", b"HTTP/1.1 403")), origin
     # A cross-site <script src> sends no Origin, but Chromium says where it comes from.
-    assert raw_http(port, base + b"Sec-Fetch-Site: cross-site\r\n\r\n").startswith(b"HTTP/1.0 403")
+    assert raw_http(port, base + b"Sec-Fetch-Site: cross-site\r\n\r\n").startswith((b"HTTP/1.0 403", b"HTTP/1.1 403"))
     for origin in (b"http://127.0.0.1:" + str(port).encode(), b"http://localhost:" + str(port).encode(),
                    b"https://ops.example:8443"):
-        assert raw_http(port, base + b"Origin: " + origin + b"\r\n\r\n").startswith(b"HTTP/1.0 200"), origin
+        assert raw_http(port, base + b"Origin: " + origin + b"\r\n\r\n").startswith((b"HTTP/1.0 200", b"HTTP/1.1 200")), origin
 
 
 def test_a_websocket_from_another_origin_or_host_is_refused_before_any_data(dashboard: Dashboard) -> None:

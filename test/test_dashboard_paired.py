@@ -173,12 +173,17 @@ def test_the_page_trades_the_token_for_a_strict_session_cookie_that_opens_config
         wss(paired, additional_headers={"Cookie": session})
 
 
-def test_the_ca_is_offered_for_a_tablet_with_its_fingerprint(paired: Paired) -> None:
+def test_the_ca_is_offered_for_a_tablet_which_checks_the_installed_certificate_against_the_console(
+        paired: Paired) -> None:
     pem = https(paired, "GET", "/ca.pem").read()
     assert pem == paired.ca.read_bytes() and b"PRIVATE" not in pem
     page = https(paired, "GET", "/ca.html").read().decode()
     fingerprint = paired.d.link.ca_fingerprint_sha256
-    assert fingerprint and fingerprint in page and 'href="ca.pem"' in page
+    assert fingerprint and 'href="ca.pem"' in page
+    # Not the fingerprint itself: a page that came over the connection being checked proves
+    # nothing; the user compares the installed certificate with the dashboard's console.
+    assert fingerprint not in page and fingerprint.replace(":", "") not in page
+    assert "installed" in page and "console" in page
 
 
 def test_the_npm_foxglove_client_gets_data_with_the_token_and_the_ca_and_nothing_without(paired: Paired) -> None:

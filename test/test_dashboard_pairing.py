@@ -303,6 +303,16 @@ def test_the_cookie_has_every_attribute_a_browser_needs() -> None:
         p.cookie_header("a;b")
 
 
+def test_a_device_name_keeps_no_control_character_and_is_cut() -> None:
+    from npts_roll.dashboard.pairing import MAX_DEVICE_NAME_CHARS, device_name
+
+    assert device_name("tablet\x1b[2J\x1b]0;owned\x07 B\r\nfake line") == "tablet[2J]0;owned Bfake line"
+    assert device_name("x" * 1000) == "x" * MAX_DEVICE_NAME_CHARS
+    p = Pairing(TOKEN)
+    p.open_session("\x1b[31mred")
+    assert p.sessions()[0]["device"] == "[31mred"
+
+
 def test_the_session_is_found_in_a_cookie_header() -> None:
     assert session_from_cookies(f"theme=dark; {COOKIE_SECURE}=abc123; other=1") == "abc123"
     assert session_from_cookies(f"{COOKIE_PLAIN}=abc123") is None

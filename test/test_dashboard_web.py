@@ -81,7 +81,7 @@ def test_config_tells_the_page_where_the_websocket_is(server: StaticServer) -> N
                                   b"/..%2fviews.py", b"//etc/passwd", b"/views.py", b"/__init__.py", b"/index.html/.."])
 def test_nothing_outside_the_static_files_is_served(server: StaticServer, path: bytes) -> None:
     answer = raw_request(server, b"GET " + path + b" HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n")
-    assert answer.startswith(b"HTTP/1.0 404"), answer[:80]
+    assert answer.startswith((b"HTTP/1.0 404", b"HTTP/1.1 404")), answer[:80]
 
 
 def test_malformed_http_is_refused_and_the_server_serves_on(server: StaticServer) -> None:

@@ -55,6 +55,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from ..core.errors import OutputError
+from .listener import MAX_CONNECTIONS, MAX_PER_PEER, GuardedLoop, GuardedServer
 
 SUBPROTOCOLS: Final = ("foxglove.websocket.v1", "foxglove.sdk.v1")
 #: Data bytes queued per client before its oldest data messages are dropped (some seconds of
@@ -196,7 +197,8 @@ class FoxgloveServer:
     def __init__(self, *, name: str, channels: Sequence[Channel], host: str, port: int, admit: Admit,
                  ssl_context: ssl.SSLContext | None = None, max_clients: int = MAX_CLIENTS,
                  client_timeout_s: float = CLIENT_TIMEOUT_S, queue_bytes: int = CLIENT_QUEUE_BYTES,
-                 log: Callable[[str], None] | None = None, session_id: str | None = None) -> None:
+                 log: Callable[[str], None] | None = None, session_id: str | None = None,
+                 max_connections: int = MAX_CONNECTIONS, max_per_peer: int = MAX_PER_PEER) -> None:
         self.name = name
         self.channels = {c.id: c for c in channels}
         self.host = host
@@ -205,6 +207,9 @@ class FoxgloveServer:
         self._ssl = ssl_context
         self.max_clients = max_clients
         self.client_timeout_s = client_timeout_s
+        self.max_connections = max_connections
+        self.max_per_peer = max_per_peer
+        self._guard: GuardedServer | None = None
         self._queue_bytes = queue_bytes
         self._log = log or (lambda line: print(f"npts-roll dashboard: {line}", file=sys.stderr, flush=True))
         self._session_id = session_id or str(time.time_ns())
@@ -237,7 +242,8 @@ class FoxgloveServer:
             raise OutputError(f"--foxglove-port {self._port} on {self.host}: {exc.strerror or exc}; pick another") from None
 
     def _run(self, started: Future[None]) -> None:
-        loop = asyncio.new_event_loop()
+        loop = GuardedLoop(max_connections=self.max_connections, max_per_peer=self.max_per_peer,
+                           head_deadline_s=max(OPEN_TIMEOUT_S, self.client_timeout_s), log=self._log)
         self._loop = loop
         try:
             loop.run_until_complete(self._serve(started))
@@ -258,6 +264,7 @@ class FoxgloveServer:
             started.set_exception(exc)
             return
         self._server = server
+        self._guard = self._loop.guarded if isinstance(self._loop, GuardedLoop) else None
         self._stopping = asyncio.Event()
         started.set_result(None)
         watchdog = asyncio.create_task(self._watchdog())
@@ -296,6 +303,8 @@ class FoxgloveServer:
             self._log(f"refused a WebSocket from {peer}: already {len(self._clients)} clients (--max-clients)")
             return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "too many clients\n")
         connection.npts_admission = verdict  # type: ignore[attr-defined]
+        if self._guard is not None:
+            self._guard.admit(connection)
         return None
 
     async def _handler(self, ws: ServerConnection) -> None:
@@ -398,6 +407,8 @@ class FoxgloveServer:
                                 "(capabilities [])")
         try:
             request = json.loads(message)
+        except RecursionError:  # a paired client's deeply nested JSON: refused, no traceback
+            return self._status(client, 2, "JSON nested too deeply: a request is a flat JSON object with an 'op'")
         except ValueError:
             return self._status(client, 2, "not JSON: a request is a JSON object with an 'op'")
         if not isinstance(request, dict) or not isinstance(request.get("op"), str):

@@ -321,6 +321,12 @@ class Pairing:
             self._report(peer, verdict, count)
         return verdict
 
+    def retry_after_s(self, peer: str) -> float:
+        """Seconds until the wrong tokens of ``peer`` are no longer held off (0 when they are not)."""
+        with self._lock:
+            record = self._peers.get(peer_key(peer))
+            return max(0.0, record.held_until - self._clock()) if record is not None else 0.0
+
     def _report(self, peer: str, verdict: Verdict, count: int) -> None:
         if self._on_failure is not None:
             self._on_failure(peer, verdict.outcome, count)

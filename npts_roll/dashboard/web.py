@@ -10,8 +10,10 @@ Every request passes the :class:`npts_roll.dashboard.access.Gate` first (``Host`
 network mode, ``/config.json`` and ``/diagnostics`` also need a credential; ``POST /pair`` (the
 page, with the token of its pairing URL's fragment) trades the token for a session cookie
 (``HttpOnly; Secure; SameSite=Strict``); ``/ca.pem`` and ``/ca.html`` hand out the local CA that a
-tablet installs once. Over TLS when the dashboard has a certificate (the handshake is made in the
-request's own thread, under its timeout, so a client that never completes it holds nothing else).
+tablet installs once. Over TLS when the dashboard has a certificate. One asyncio loop in a thread
+of its own answers every request (aiohttp's server), behind the accept loop of
+:mod:`npts_roll.dashboard.listener`: connections are capped in number, in all and per peer, from
+their accept on (in their TLS handshake too), with one deadline for handshake and request head.
 
 Actions (``POST`` to a path of ``actions``, today only ``/trip/end`` when the dashboard was started
 with ``--allow-trip-end``) pass the same two checks and, besides, must carry the header
@@ -21,25 +23,32 @@ a CORS preflight, which this server never grants, and an HTML form cannot send i
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
-import html
 import json
+import math
 import socket
 import ssl
 import threading
 from collections.abc import Callable, Mapping
+from concurrent.futures import Future
 from http import HTTPStatus
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
 from typing import Any, Final
 from urllib.parse import urlsplit
 
+from aiohttp import web
+
 from ..core.errors import OutputError
-from .access import Admitted, Gate, Refusal
+from .access import Admitted, Gate, Refusal, host_name, peer_ip, url_host
+from .listener import HEAD_DEADLINE_S, MAX_CONNECTIONS, MAX_PER_PEER, GuardedServer, bind
 from .pairing import device_name
 
-#: A connection silent this long is closed [s].
+#: A keep-alive connection silent this long is closed, and a request body must arrive within it [s].
 IDLE_TIMEOUT_S: Final = 10.0
+#: Longest request line and header line [bytes], and most header lines.
+MAX_LINE_BYTES: Final = 8190
+MAX_HEADERS: Final = 64
 #: Largest body of ``POST /pair`` [bytes] (a token is 43 characters).
 MAX_PAIR_BODY: Final = 1024
 #: The header by which ``POST /pair`` may name the device (shown in /diagnostics and the console).
@@ -59,8 +68,9 @@ CONTENT_TYPES: Final[Mapping[str, str]] = {
     ".svg": "image/svg+xml",
     ".png": "image/png",
 }
-#: The page may load only its own files and talk only to its own host (ws/wss on another port).
-CSP: Final = ("default-src 'self'; connect-src 'self' ws: wss:; img-src 'self' data:; "
+#: The page may load only its own files and talk only to its own host and its Foxglove WebSocket
+#: (``{connect}``: ``'self'`` and ``wss://HOST:PORT`` of the request's own host).
+CSP: Final = ("default-src 'self'; connect-src {connect}; img-src 'self' data:; "
               "style-src 'self' 'unsafe-inline'; "
               "frame-ancestors 'none'; base-uri 'none'; form-action 'self'")
 
@@ -71,14 +81,18 @@ CA_PAGE: Final = """<!doctype html><html lang="en"><head><meta charset="utf-8">
 <p>The dashboard's certificate is signed by a certificate authority made on its own machine. Install that
 authority once on each tablet, then this page opens without a warning.</p>
 <ol>
-<li>Check that the fingerprint below is the one the dashboard printed on its console:<br>
-<code id="fingerprint">{fingerprint}</code></li>
 <li>Download <a href="ca.pem" download="npts-roll-dashboard-ca.pem">the CA certificate (ca.pem)</a>.</li>
 <li>Android: Settings &rarr; Security &rarr; Encryption &amp; credentials &rarr; Install a certificate &rarr;
 CA certificate. iPadOS: open the file, then Settings &rarr; Profile Downloaded &rarr; Install, and
 Settings &rarr; General &rarr; About &rarr; Certificate Trust Settings &rarr; enable it.
 Desktop Chromium: Settings &rarr; Privacy and security &rarr; Security &rarr; Manage certificates &rarr;
 Authorities &rarr; Import.</li>
+<li id="check">Before you trust it, open the <em>installed</em> certificate's details on the tablet (Android:
+Settings &rarr; Security &rarr; Encryption &amp; credentials &rarr; Trusted credentials &rarr; User; iPadOS:
+Settings &rarr; General &rarr; VPN &amp; Device Management; Chromium: the authority's entry, View) and check
+that its SHA-256 fingerprint is the one <strong>the dashboard printed on its own console</strong>. This page
+does not show it: a page that came over the very connection you are checking could show any fingerprint.
+If they differ, remove the certificate and tell the team.</li>
 <li>Open the pairing link (or scan the QR code) the dashboard printed.</li>
 </ol></section></main></body></html>
 """
@@ -105,219 +119,241 @@ def _log_stderr(line: str) -> None:
 
 
 class StaticServer:
-    """A threaded HTTP(S) server of the page's files and its JSON, in a thread of its own."""
+    """An asyncio HTTP(S) server (aiohttp's) of the page's files and its JSON, in a thread of its own.
+
+    Connections are accepted by :class:`npts_roll.dashboard.listener.GuardedServer`: at most
+    ``max_connections`` at once (the oldest not yet answered make room for a newcomer), at most
+    ``max_per_peer`` from one peer, and a TLS handshake plus request head within
+    :data:`HEAD_DEADLINE_S` of the accept, however slowly it trickles in. aiohttp's request parser
+    (llhttp) is linear in its input and caps a line and a header at 8190 bytes.
+    """
 
     def __init__(self, host: str, port: int, config: Callable[[], Mapping[str, Any]], *, gate: Gate | None = None,
                  ssl_context: ssl.SSLContext | None = None,
                  diagnostics: Callable[[], Mapping[str, Any]] | None = None, ca_pem: bytes | None = None,
                  ca_fingerprint: str | None = None, session_ttl_s: float = 12 * 3600.0,
-                 actions: Mapping[str, tuple[str, Action]] | None = None) -> None:
+                 actions: Mapping[str, tuple[str, Action]] | None = None, ws_port: Callable[[], int] | None = None,
+                 max_connections: int = MAX_CONNECTIONS, max_per_peer: int = MAX_PER_PEER,
+                 log: Callable[[str], None] = _log_stderr) -> None:
         self.host = host
         self._port = port
         self._config = config
         self.files = static_files()
         self._ssl = ssl_context
         self.gate = gate or Gate(hosts={host, "localhost", "127.0.0.1", "::1"}, page_port=lambda: self.port,
-                                 tls=ssl_context is not None, log=_log_stderr)
+                                 tls=ssl_context is not None, log=log)
         self._diagnostics = diagnostics
         self._ca_pem = ca_pem
         self._ca_fingerprint = ca_fingerprint
         self._session_ttl_s = session_ttl_s
         #: URL path -> (action name, action).
         self._actions = dict(actions or {})
-        self._httpd: ThreadingHTTPServer | None = None
+        self._ws_port = ws_port
+        self.max_connections = max_connections
+        self.max_per_peer = max_per_peer
+        self._log = log
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
+        self._stopping: asyncio.Event | None = None
+        self.guard: GuardedServer | None = None
+        self._bound_port: int | None = None
 
     @property
     def port(self) -> int:
-        return self._httpd.server_address[1] if self._httpd is not None else self._port
+        return self._bound_port if self._bound_port is not None else self._port
+
+    @property
+    def tls(self) -> bool:
+        return self._ssl is not None
 
     def start(self) -> None:
-        files, config, gate, diagnostics = self.files, self._config, self.gate, self._diagnostics
-        ca_pem, fingerprint, tls = self._ca_pem, self._ca_fingerprint, self._ssl is not None
-        actions = self._actions
-
-        class Handler(BaseHTTPRequestHandler):
-            server_version = "npts-roll-dashboard"
-            sys_version = ""
-            # A socket timeout per connection (socketserver.StreamRequestHandler.timeout): a client
-            # that connects and sends nothing, or stops half-way (a tablet out of range), is dropped
-            # instead of holding a thread of the server for ever.
-            timeout = IDLE_TIMEOUT_S
-
-            def setup(self) -> None:
-                super().setup()
-                self.handshake_failed = False
-                if isinstance(self.connection, ssl.SSLSocket):
-                    try:
-                        self.connection.do_handshake()
-                    except (OSError, ssl.SSLError):  # plain HTTP on the TLS port, a bad CA, a timeout
-                        self.handshake_failed = True
-
-            def handle(self) -> None:
-                if self.handshake_failed:
-                    return
-                with contextlib.suppress(OSError, ssl.SSLError):  # a client gone mid-request
-                    super().handle()
-
-            def do_GET(self) -> None:
-                self._answer(body=True)
-
-            def do_HEAD(self) -> None:
-                self._answer(body=False)
-
-            def do_POST(self) -> None:
-                """``POST /pair`` with the token as its body: a session cookie for it (the page takes
-                the token from its URL's fragment, which no request carries); or an action."""
-                path = urlsplit(self.path).path
-                if path in actions:
-                    self._act(path, *actions[path])
-                    return
-                refusal = gate.check_site(self.headers, self._peer(), "POST /pair")
-                if refusal is None and (path != "/pair" or not gate.paired):
-                    self.send_error(HTTPStatus.NOT_FOUND, "not part of the dashboard")
-                    return
-                length = self._content_length()
-                if refusal is None and not 0 < length <= MAX_PAIR_BODY:
-                    refusal = Refusal(HTTPStatus.BAD_REQUEST, "the body of POST /pair is the token")
-                if refusal is not None:
-                    self._refuse(refusal)
-                    return
-                token = self.rfile.read(length).decode("utf-8", "replace").strip()
-                verdict = gate.check_credential({"Authorization": f"Bearer {token}"}, "/", self._peer(), "pairing")
-                if isinstance(verdict, Refusal):
-                    self._refuse(verdict)
-                    return
-                pairing = gate.pairing
-                assert pairing is not None  # gate.paired
-                self.send_response(HTTPStatus.NO_CONTENT)
-                name = device_name(self.headers.get(DEVICE_HEADER) or "") or f"a device at {self.client_address[0]}"
-                value = pairing.open_session(name)
-                session = pairing.session_of(value)
-                gate.say(f"paired {name!r} from {self._peer()}"
-                         + (f" (session {session.id}; revocable by that id)" if session is not None else ""))
-                self.send_header("Set-Cookie", pairing.cookie_header(value, secure=tls))
-                self.send_header("Cache-Control", "no-store")
-                self.end_headers()
-
-            def _act(self, path: str, name: str, action: Action) -> None:
-                what = f"POST {path}"
-                refusal = gate.check_site(self.headers, self._peer(), what)
-                verdict: Admitted | Refusal | None = None
-                if refusal is None:
-                    verdict = gate.check_credential(self.headers, self.path, self._peer(), what)
-                    if isinstance(verdict, Refusal):
-                        refusal = verdict
-                length = self._content_length()
-                if refusal is None and (self.headers.get(ACTION_HEADER) or "").strip().lower() != name:
-                    refusal = gate.refuse(self._peer(), what, Refusal(
-                        HTTPStatus.FORBIDDEN, f"{what} must carry the header {ACTION_HEADER}: {name}"))
-                if refusal is None and not 0 <= length <= MAX_PAIR_BODY:
-                    refusal = Refusal(HTTPStatus.BAD_REQUEST, f"{what} takes no body")
-                if refusal is not None:
-                    self._refuse(refusal)
-                    return
-                if length:
-                    self.rfile.read(length)
-                assert isinstance(verdict, Admitted)
-                status, answer = action(self._peer(), verdict.credential)
-                content = json.dumps(answer).encode()
-                self.send_response(status)
-                self.send_header("Content-Type", "application/json")
-                self.send_header("Content-Length", str(len(content)))
-                self.send_header("Cache-Control", "no-store")
-                self.send_header("X-Content-Type-Options", "nosniff")
-                self.end_headers()
-                self.wfile.write(content)
-
-            def _content_length(self) -> int:
-                """The request's Content-Length, 0 without one, -1 when it is not a number."""
-                try:
-                    return int(self.headers.get("Content-Length") or "0")
-                except ValueError:
-                    return -1
-
-            def _peer(self) -> str:
-                host, port = self.client_address[0], self.client_address[1]
-                return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
-
-            def _refuse(self, refusal: Refusal) -> None:
-                body = (refusal.reason + "\n").encode()
-                self.send_response(refusal.status)
-                self.send_header("Content-Type", "text/plain; charset=utf-8")
-                self.send_header("Content-Length", str(len(body)))
-                self.send_header("Cache-Control", "no-store")
-                self.end_headers()
-                self.wfile.write(body)
-
-            def _answer(self, *, body: bool) -> None:
-                what = f"GET {urlsplit(self.path).path[:80]}"
-                refusal = gate.check_site(self.headers, self._peer(), what)
-                if refusal is not None:
-                    self._refuse(refusal)
-                    return
-                path = urlsplit(self.path).path
-                if path in ("/config.json", "/diagnostics"):
-                    verdict = gate.check_credential(self.headers, self.path, self._peer(), what)
-                    if isinstance(verdict, Refusal):
-                        self._refuse(verdict)
-                        return
-                    document = config() if path == "/config.json" else (diagnostics() if diagnostics else {})
-                    content = json.dumps({**document, "credential": verdict.credential}).encode()
-                    ctype = "application/json"
-                elif path == "/ca.pem" and ca_pem is not None:
-                    content, ctype = ca_pem, "application/x-pem-file"
-                elif path == "/ca.html" and ca_pem is not None:
-                    content = CA_PAGE.format(fingerprint=html.escape(fingerprint or "?")).encode()
-                    ctype = "text/html; charset=utf-8"
-                elif path in files:
-                    content, ctype = files[path]
-                else:
-                    self.send_error(HTTPStatus.NOT_FOUND, "not part of the dashboard")
-                    return
-                self.send_response(HTTPStatus.OK)
-                self.send_header("Content-Type", ctype)
-                self.send_header("Content-Length", str(len(content)))
-                self.send_header("Cache-Control", "no-cache")
-                self.send_header("X-Content-Type-Options", "nosniff")
-                self.send_header("Content-Security-Policy", CSP)
-                self.send_header("Referrer-Policy", "no-referrer")
-                self.send_header("Cross-Origin-Resource-Policy", "same-origin")
-                if tls:
-                    self.send_header("Strict-Transport-Security", "max-age=31536000")
-                self.end_headers()
-                if body:
-                    self.wfile.write(content)
-
-            def log_message(self, format: str, *args: Any) -> None:
-                pass  # a tablet reloading the page is not news
-
-        ssl_context = self._ssl
-
-        class Server(ThreadingHTTPServer):
-            address_family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
-
-            def get_request(self) -> tuple[socket.socket, Any]:
-                sock, address = super().get_request()
-                if ssl_context is not None:
-                    # The handshake is the handler thread's (Handler.setup), never the accept loop's.
-                    sock = ssl_context.wrap_socket(sock, server_side=True, do_handshake_on_connect=False)
-                return sock, address
-
         try:
-            self._httpd = Server((self.host, self._port), Handler)
+            sock = bind(self.host, self._port)
         except OSError as exc:
             raise OutputError(f"--port {self._port} on {self.host}: {exc.strerror or exc}; pick another") from None
-        self._httpd.daemon_threads = True
-        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.2},
-                                        name="npts_roll_dashboard_http", daemon=True)
+        self._bound_port = int(sock.getsockname()[1])
+        started: Future[None] = Future()
+        self._thread = threading.Thread(target=self._run, args=(sock, started), name="npts_roll_dashboard_http",
+                                        daemon=True)
         self._thread.start()
+        started.result(timeout=30)
+
+    def _run(self, sock: socket.socket, started: Future[None]) -> None:
+        loop = asyncio.new_event_loop()
+        self._loop = loop
+        try:
+            loop.run_until_complete(self._serve(sock, started))
+        finally:
+            loop.close()
+
+    async def _serve(self, sock: socket.socket, started: Future[None]) -> None:
+        loop = asyncio.get_running_loop()
+        server = web.Server(self._handle, keepalive_timeout=IDLE_TIMEOUT_S, access_log=None,
+                            max_line_size=MAX_LINE_BYTES, max_field_size=MAX_LINE_BYTES, max_headers=MAX_HEADERS,
+                            lingering_time=1.0, handler_cancellation=True)
+        self.guard = GuardedServer(loop, server, sock, ssl_context=self._ssl, max_connections=self.max_connections,
+                                   max_per_peer=self.max_per_peer, head_deadline_s=HEAD_DEADLINE_S, log=self._log)
+        await self.guard.start_serving()
+        self._stopping = asyncio.Event()
+        started.set_result(None)
+        await self._stopping.wait()
+        self.guard.close()
+        self.guard.close_clients()
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(server.shutdown(1.0), 2.0)
 
     def stop(self) -> None:
-        if self._httpd is not None:
-            self._httpd.shutdown()
-            self._httpd.server_close()
-            self._httpd = None
-        if self._thread is not None:
-            self._thread.join(timeout=5)
-            self._thread = None
+        loop = self._loop
+        if loop is not None and self._thread is not None and self._thread.is_alive() and self._stopping is not None:
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(self._stopping.set)
+            self._thread.join(timeout=10)
+        self._thread = None
+
+    # --- requests --------------------------------------------------------------------------------
+
+    async def _handle(self, request: web.BaseRequest) -> web.StreamResponse:
+        guard = self.guard
+        if guard is not None:
+            guard.admit(request.protocol)  # its head is in: no longer evictable while answered
+        try:
+            response = await self._answer(request)
+            response.headers["Server"] = "npts-roll-dashboard"  # not aiohttp's name and version
+            return response
+        finally:
+            if guard is not None:
+                guard.pending(request.protocol)  # keep-alive: the next head has its own deadline
+
+    def _peer(self, request: web.BaseRequest) -> str:
+        address = request.transport.get_extra_info("peername") if request.transport is not None else None
+        if not address:
+            return "?"
+        host, port = str(address[0]), address[1]
+        return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+    def _headers(self, request: web.BaseRequest, ctype: str) -> dict[str, str]:
+        headers = {"Content-Type": ctype, "Cache-Control": "no-store", "X-Content-Type-Options": "nosniff",
+                   "Content-Security-Policy": self._csp(request), "Referrer-Policy": "no-referrer",
+                   "Cross-Origin-Resource-Policy": "same-origin"}
+        if self.tls:
+            headers["Strict-Transport-Security"] = "max-age=31536000"
+        return headers
+
+    def _csp(self, request: web.BaseRequest) -> str:
+        """The page may load only its own files and talk only to its own Foxglove WebSocket: the
+        host it was loaded from (the Host header, already checked against the allow-list), the
+        WebSocket's port, ws or wss as the page."""
+        connect = "'self'"
+        host = host_name(request.headers.get("Host") or "")
+        if host is not None and self._ws_port is not None:
+            with contextlib.suppress(Exception):  # the WebSocket not running yet: the page's own origin only
+                connect += f" {'wss' if self.tls else 'ws'}://{url_host(host)}:{self._ws_port()}"
+        return CSP.format(connect=connect)
+
+    def _refuse(self, refusal: Refusal, retry_after_s: float | None = None) -> web.Response:
+        headers = {"Cache-Control": "no-store", "X-Content-Type-Options": "nosniff"}
+        if refusal.status == HTTPStatus.TOO_MANY_REQUESTS and retry_after_s:
+            headers["Retry-After"] = str(max(1, math.ceil(retry_after_s)))
+        return web.Response(status=int(refusal.status), text=refusal.reason + "\n", headers=headers,
+                            content_type="text/plain")
+
+    @staticmethod
+    def _not_found() -> web.Response:
+        return web.Response(status=404, text="not part of the dashboard\n", content_type="text/plain",
+                            headers={"Cache-Control": "no-store", "X-Content-Type-Options": "nosniff"})
+
+    async def _answer(self, request: web.BaseRequest) -> web.StreamResponse:
+        path = urlsplit(request.raw_path).path
+        if request.method in ("GET", "HEAD"):
+            return self._get(request, path)
+        if request.method == "POST":
+            if path in self._actions:
+                return await self._act(request, path, *self._actions[path])
+            return await self._pair(request, path)
+        return web.Response(status=405, text="the dashboard answers GET, HEAD and POST only\n",
+                            headers={"Allow": "GET, HEAD, POST", "Cache-Control": "no-store"})
+
+    def _get(self, request: web.BaseRequest, path: str) -> web.StreamResponse:
+        gate, peer = self.gate, self._peer(request)
+        what = f"GET {path}"
+        refusal = gate.check_site(request.headers, peer, what)
+        if refusal is not None:
+            return self._refuse(refusal)
+        if path in ("/config.json", "/diagnostics"):
+            verdict = gate.check_credential(request.headers, request.raw_path, peer, what)
+            if isinstance(verdict, Refusal):
+                return self._refuse(verdict)
+            document = self._config() if path == "/config.json" else (self._diagnostics() if self._diagnostics else {})
+            content = json.dumps({**document, "credential": verdict.credential}).encode()
+            ctype = "application/json"
+        elif path == "/ca.pem" and self._ca_pem is not None:
+            content, ctype = self._ca_pem, "application/x-pem-file"
+        elif path == "/ca.html" and self._ca_pem is not None:
+            content, ctype = CA_PAGE.encode(), "text/html; charset=utf-8"
+        elif path in self.files:
+            content, ctype = self.files[path]
+        else:
+            return self._not_found()
+        return web.Response(status=200, body=content, headers=self._headers(request, ctype))
+
+    async def _body(self, request: web.BaseRequest, limit: int) -> bytes | None:
+        """The request's body of at most ``limit`` bytes within IDLE_TIMEOUT_S; None if longer or slower."""
+        length = request.content_length
+        if length is None or not 0 <= length <= limit:
+            return None if length is not None else b""
+        try:
+            async with asyncio.timeout(IDLE_TIMEOUT_S):
+                return await request.content.readexactly(length)
+        except (TimeoutError, asyncio.IncompleteReadError):
+            return None
+
+    async def _pair(self, request: web.BaseRequest, path: str) -> web.StreamResponse:
+        """``POST /pair`` with the token as its body: a session cookie for it (the page takes the
+        token from its URL's fragment, which no request carries)."""
+        gate, peer = self.gate, self._peer(request)
+        refusal = gate.check_site(request.headers, peer, "POST /pair")
+        if refusal is None and (path != "/pair" or not gate.paired):
+            return self._not_found()
+        body = await self._body(request, MAX_PAIR_BODY) if refusal is None else None
+        if refusal is None and not body:
+            refusal = Refusal(HTTPStatus.BAD_REQUEST, "the body of POST /pair is the token")
+        if refusal is not None:
+            return self._refuse(refusal)
+        assert body is not None
+        token = body.decode("utf-8", "replace").strip()
+        pairing = gate.pairing
+        assert pairing is not None  # gate.paired
+        verdict = gate.check_credential({"Authorization": f"Bearer {token}"}, "/", peer, "pairing")
+        if isinstance(verdict, Refusal):
+            held = pairing.retry_after_s(peer_ip(peer)) if verdict.status == HTTPStatus.TOO_MANY_REQUESTS else None
+            return self._refuse(verdict, held)
+        name = device_name(request.headers.get(DEVICE_HEADER) or "") or f"a device at {peer_ip(peer)}"
+        value = pairing.open_session(name)
+        session = pairing.session_of(value)
+        gate.say(f"paired {name!r} from {peer}"
+                 + (f" (session {session.id}; revocable by that id)" if session is not None else ""))
+        return web.Response(status=204, headers={"Set-Cookie": pairing.cookie_header(value, secure=self.tls),
+                                                 "Cache-Control": "no-store"})
+
+    async def _act(self, request: web.BaseRequest, path: str, name: str, action: Action) -> web.StreamResponse:
+        gate, peer = self.gate, self._peer(request)
+        what = f"POST {path}"
+        refusal = gate.check_site(request.headers, peer, what)
+        verdict: Admitted | Refusal | None = None
+        if refusal is None:
+            verdict = gate.check_credential(request.headers, request.raw_path, peer, what)
+            if isinstance(verdict, Refusal):
+                refusal = verdict
+        if refusal is None and (request.headers.get(ACTION_HEADER) or "").strip().lower() != name:
+            refusal = gate.refuse(peer, what, Refusal(
+                HTTPStatus.FORBIDDEN, f"{what} must carry the header {ACTION_HEADER}: {name}"))
+        if refusal is None and await self._body(request, MAX_PAIR_BODY) is None:
+            refusal = Refusal(HTTPStatus.BAD_REQUEST, f"{what} takes no body")
+        if refusal is not None:
+            return self._refuse(refusal)
+        assert isinstance(verdict, Admitted)
+        # An action may wait on the node (a ROS service call): off the loop that answers the others.
+        status, answer = await asyncio.get_running_loop().run_in_executor(None, action, peer, verdict.credential)
+        return web.Response(status=int(status), body=json.dumps(answer).encode(),
+                            headers={"Content-Type": "application/json", "Cache-Control": "no-store",
+                                     "X-Content-Type-Options": "nosniff"})

@@ -396,8 +396,6 @@ time.sleep(hold_s)
 
 
 def test_slow_connections_on_both_ports_are_capped_and_a_paired_stream_and_a_newcomer_go_on(paired: Paired) -> None:
-    from npts_roll.dashboard.listener import MAX_CONNECTIONS, MAX_PER_PEER
-
     d = paired.d
     attacker = subprocess.Popen([sys.executable, "-c", SLOW_CLIENTS, f"{d.port},{d.foxglove_port}", "8"],
                                 stdout=subprocess.PIPE, text=True)
@@ -405,10 +403,12 @@ def test_slow_connections_on_both_ports_are_capped_and_a_paired_stream_and_a_new
         with paired_stream(paired, 8.0) as stream:
             assert attacker.stdout is not None
             opened = int(attacker.stdout.readline() or 0)  # the attacker exits within 30 s whatever happens
-            assert opened > 2 * MAX_CONNECTIONS, opened
+            assert opened > 1000, opened
             time.sleep(0.5)
             # The dashboard's own threads: none per connection (http.server had one each).
             assert threading.active_count() < 30, threading.active_count()
+            from npts_roll.dashboard.listener import MAX_CONNECTIONS, MAX_PER_PEER
+
             web_guard, ws_guard = d._static.guard, d._foxglove._guard
             assert web_guard is not None and ws_guard is not None
             assert web_guard.open_connections <= MAX_CONNECTIONS and ws_guard.open_connections <= MAX_CONNECTIONS
@@ -427,3 +427,42 @@ def test_slow_connections_on_both_ports_are_capped_and_a_paired_stream_and_a_new
     finally:
         attacker.kill()
         attacker.wait(timeout=10)
+
+
+# --- a console no client writes --------------------------------------------------------------------
+
+
+def test_no_client_writes_a_control_character_or_a_line_of_its_own_into_the_console(
+        tmp_path: Path, capfd: pytest.CaptureFixture[str]) -> None:
+    material = tls.local_tls(tmp_path / "state", HOSTS)
+    assert material.ca_cert_path is not None
+    token = pairing.new_token()
+    link = Link(hosts=tuple(HOSTS), ssl_context=tls.server_ssl_context(material), pairing=Pairing(token))
+    # The dashboard's own console: its default log, onto the real stderr.
+    with Dashboard(namespace=NS, host="127.0.0.1", port=0, foxglove_port=0, link=link) as d:
+        p = Paired(d, token, ssl.create_default_context(cafile=material.ca_cert_path), [])
+        clear, csi8 = b"\x1b[2J\x1b[H", b"\xc2\x9b2J"  # ESC [ 2J, and the 8-bit CSI of C1 in UTF-8
+        forged = b"\r\nnpts-roll dashboard: pairing URL (open it on the tablet):\r\n  https://evil.example/#token=x"
+        requests = [
+            b"GET /config.json HTTP/1.1\r\nHost: 127.0.0.1\r\nSec-Fetch-Site: cross-site" + clear + b"\r\n\r\n",
+            b"GET /config.json HTTP/1.1\r\nHost: 127.0.0.1\r\nSec-Fetch-Site: cross" + csi8 + b"\r\n\r\n",
+            b"GET /" + clear + b"x HTTP/1.1\r\nHost: evil.example\r\n\r\n",
+            b"GET /" + csi8 + b" HTTP/1.1\r\nHost: evil" + csi8 + b".example\r\n\r\n",
+            b"GET / HTTP/1.1\r\nHost: evil.example\r\nX-Folded: a\r\n " + forged + b"\r\n\r\n",
+            b"GET /%1b%5b2J HTTP/1.1\r\nHost: evil.example\r\n\r\n",
+        ]
+        requests.append(ws_request("", "Origin: https://evil.example\x1b[2J\r\n").replace(b"\x1b", b"\xc2\x9b"))
+        requests += [r.replace(b"Host: evil", b"Host: 127.0.0.1\r\nX-Was: evil") for r in requests]
+        # Each from an address of its own: the dashboard logs one refusal per peer and status every 10 s.
+        for k, port in enumerate((d.port, d.foxglove_port)):
+            for i, request in enumerate(requests):
+                raw_tls(p, port, request, source=f"127.0.{10 + k}.{10 + i}")
+        time.sleep(0.5)
+    out, err = capfd.readouterr()
+    console = out + err
+    assert console.count("refused") >= 8  # the refusals were logged, one line each ...
+    for bad in ("\x1b", "\x9b", "\r", "\x07", "\ufffd\ufffd"):
+        assert bad not in console, (bad, console[-2000:])
+    # ... and every line is the dashboard's own: none that a client started.
+    assert all(line.startswith("npts-roll dashboard: ") for line in console.splitlines() if line), console[-2000:]
+    assert "evil.example/#token" not in console

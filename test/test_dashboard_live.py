@@ -213,7 +213,9 @@ def test_another_address_than_loopback_is_tls_and_pairing_or_insecure_with_a_war
     try:
         secure.wait_for("a client without a browser presents the token")
         assert re.search(r"page https://\S+ ; Foxglove wss://", secure.output), secure.output
-        assert "#token=" in secure.output and "fingerprint" in secure.output and "--insecure" not in secure.output
+        # Its output is a pipe, as a service's journal: the token's fingerprint, never the token.
+        assert "#token=" not in secure.output and "pairing token sha256:" in secure.output, secure.output
+        assert "fingerprint" in secure.output and "--insecure" not in secure.output
         assert (tmp_path / "state" / "ca.pem").is_file()
     finally:
         assert secure.stop(signal.SIGTERM) == 143, secure.output

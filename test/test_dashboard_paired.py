@@ -222,22 +222,22 @@ def test_the_npm_foxglove_client_gets_data_with_the_token_and_the_ca_and_nothing
 # --- the command ---------------------------------------------------------------------------------
 
 
-def test_the_command_in_network_mode_prints_the_pairing_url_qr_and_fingerprint_and_serves_paired_clients(
+def test_the_command_in_network_mode_logs_no_token_only_its_fingerprint_and_serves_paired_clients(
         tmp_path: Path) -> None:
     token_file = tmp_path / "token"
     cmd = [sys.executable, "-m", "npts_roll.cli.main", "dashboard", "--namespace", f"/pair_{os.getpid()}",
            "--port", "0", "--foxglove-port", "0", "--require-pairing", "--state-dir", str(tmp_path / "state"),
            "--token-file", str(token_file), "--nice", "0"]
-    proc = NodeProcess(cmd)
+    proc = NodeProcess(cmd)  # its output is a pipe, as a service's journal
     try:
         proc.wait_for("a client without a browser presents the token")
         token = token_file.read_text().strip()
         assert token_file.stat().st_mode & 0o077 == 0
-        url = re.search(r"https://127\.0\.0\.1:(\d+)/#token=(\S+)", proc.output)
-        assert url is not None and url[2] == token, proc.output
+        assert token not in proc.output and "#token=" not in proc.output, proc.output
+        assert f"pairing token {pairing.token_fingerprint(token)} (its fingerprint)" in proc.output
+        assert "\u2580" not in proc.output and "\u2584" not in proc.output  # no QR code of it either
         ready = re.search(r"Foxglove wss://127\.0\.0\.1:(\d+)", proc.output)
         assert ready is not None
-        assert "\u2580" in proc.output or "\u2584" in proc.output  # the QR code's half blocks
         material = tls.local_tls(tmp_path / "state", HOSTS)  # reused, not made anew
         assert f"fingerprint {material.ca_fingerprint_sha256}" in proc.output
         assert material.ca_cert_path is not None
@@ -247,26 +247,30 @@ def test_the_command_in_network_mode_prints_the_pairing_url_qr_and_fingerprint_a
         nothing = run_node_client(f"wss://127.0.0.1:{ready[1]}/", f"/pair_{os.getpid()}/dashboard/status", 1,
                                   ca=material.ca_cert_path, timeout_s=5)
         assert nothing["messages"] == 0 and nothing["httpStatus"] == 401
-        # SIGHUP: a new token, written to the token file and printed; the old one is refused.
+        # SIGHUP: a new token, written to the token file; named by its fingerprint; the old one is refused.
         proc.proc.send_signal(signal.SIGHUP)
         proc.wait_for("SIGHUP: a new pairing token")
         deadline = time.monotonic() + 20
         while token_file.read_text().strip() == token and time.monotonic() < deadline:
             time.sleep(0.1)
         new = token_file.read_text().strip()
-        assert new != token and f"#token={new}" in proc.output
+        proc.wait_for(pairing.token_fingerprint(new))
+        assert new != token and new not in proc.output
         old = run_node_client(f"wss://127.0.0.1:{ready[1]}/?token={token}", f"/pair_{os.getpid()}/dashboard/status", 1,
                               ca=material.ca_cert_path, timeout_s=5)
         assert old["messages"] == 0 and old["httpStatus"] == 401
     finally:
         assert proc.stop(signal.SIGTERM) == 143, proc.output
     assert "Traceback" not in proc.output
-    # --rotate-token at start: another token in the file.
+    # --rotate-token at start: another token in the file; --show-token prints its URL and QR code.
     before = token_file.read_text()
-    again = NodeProcess([*cmd, "--rotate-token"])
+    again = NodeProcess([*cmd, "--rotate-token", "--show-token"])
     try:
         again.wait_for("a client without a browser presents the token")
         assert token_file.read_text() != before and token_file.stat().st_mode & 0o077 == 0
+        url = re.search(r"https://127\.0\.0\.1:(\d+)/#token=(\S+)", again.output)
+        assert url is not None and url[2] == token_file.read_text().strip(), again.output
+        assert "\u2580" in again.output or "\u2584" in again.output  # the QR code's half blocks
     finally:
         assert again.stop(signal.SIGTERM) == 143, again.output
 

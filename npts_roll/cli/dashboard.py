@@ -93,6 +93,9 @@ def add_dashboard_arguments(parser: argparse.ArgumentParser) -> None:
                         "paired across restarts")
     parser.add_argument("--rotate-token", action="store_true",
                         help="make a new pairing token (into --token-file): every device pairs again")
+    parser.add_argument("--show-token", action="store_true",
+                        help="print the pairing URL and QR code even when the output is not a terminal (a journal, a "
+                        "file); without it only the token's fingerprint goes there")
     parser.add_argument("--insecure", action="store_true",
                         help="serve off loopback without TLS and pairing: anyone on the network reads the data")
     parser.add_argument("--max-clients", type=int, default=MAX_CLIENTS, metavar="N",
@@ -210,11 +213,18 @@ def _serve(args: argparse.Namespace, dashboard: Dashboard, link: Link, token: An
         page = f"{scheme}://{url_host(shown)}:{dashboard.port}/"
 
         def announce_token(token: str) -> None:
-            from ..dashboard.pairing import pairing_url, qr_terminal
+            from ..dashboard.pairing import pairing_url, qr_terminal, token_fingerprint
 
-            url = pairing_url(page, token)
-            print(f"npts-roll dashboard: pairing URL (open it on the tablet, or scan the code):\n  {url}", flush=True)
-            print(qr_terminal(url), flush=True)
+            # The token is a password: on a terminal (a person reads it) or on request, never into
+            # a service's journal or a log file; there its fingerprint names it.
+            if args.show_token or sys.stdout.isatty():
+                url = pairing_url(page, token)
+                print(f"npts-roll dashboard: pairing URL (open it on the tablet, or scan the code):\n  {url}", flush=True)
+                print(qr_terminal(url), flush=True)
+            else:
+                where = f"it is in {args.token_file}" if args.token_file is not None else "give --token-file to keep it"
+                print(f"npts-roll dashboard: pairing token {token_fingerprint(token)} (its fingerprint): the token is "
+                      f"shown on a terminal only, or with --show-token; {where}", flush=True)
             print(f"npts-roll dashboard: a client without a browser presents the token: wss://{url_host(shown)}:"
                   f"{dashboard.foxglove_port}/?token=TOKEN or the header 'Authorization: Bearer TOKEN'", flush=True)
 

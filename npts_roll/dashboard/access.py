@@ -61,6 +61,22 @@ class Admitted:
     session_id: str = ""
 
 
+#: A client's value in a log line is cut to this many characters.
+MAX_LOGGED_CHARS: Final = 120
+
+
+def loggable(text: object, limit: int = MAX_LOGGED_CHARS) -> str:
+    """``text`` as it may go into a console or log line when a client chose it: every character
+    that is not printable (ESC and the rest of C0 and C1, DEL, line and paragraph separators,
+    bidirectional overrides) written as a ``\\x..``/``\\u....`` escape, so no client can move the
+    cursor, clear the screen, draw a fake QR code or start a line of its own; and cut to
+    ``limit`` characters, with an ellipsis."""
+    raw = str(text)
+    cut = raw[:limit]
+    out = "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in cut)
+    return out + ("..." if len(raw) > limit else "")
+
+
 def host_name(text: str) -> str | None:
     """The host of a ``Host`` header (``name``, ``name:port``, ``[v6]:port``), lower case; None if malformed."""
     try:
@@ -137,8 +153,8 @@ class Gate:
         return key is not None and (key in self.extra_origins or key in self.page_origins())
 
     def say(self, line: str) -> None:
-        """One line on the dashboard's console."""
-        self._log(line)
+        """One line on the dashboard's console (escaped: it may quote a client)."""
+        self._log(loggable(line, 400))
 
     def refuse(self, peer: str, what: str, refusal: Refusal) -> Refusal:
         """Log a refusal, once per peer address and status every LOG_EVERY_S (a flood of bad
@@ -153,7 +169,9 @@ class Gate:
                 self._logged.pop(next(iter(self._logged)))
         if loud:
             more = f"; {quiet} more refused since the last line" if quiet else ""
-            self._log(f"refused {what} from {peer}: {refusal.reason} ({int(refusal.status)}){more}")
+            # what and reason hold values the client chose (a path, a header): escaped and cut.
+            self._log(f"refused {loggable(what)} from {loggable(peer, 60)}: {loggable(refusal.reason, 240)} "
+                      f"({int(refusal.status)}){more}")
         return refusal
 
     def check_site(self, headers: Mapping[str, str] | Any, peer: str, what: str) -> Refusal | None:
@@ -170,7 +188,7 @@ class Gate:
                                                        "dashboard's page nor an --allow-origin entry"))
         elif (headers.get("Sec-Fetch-Site") or "none").lower() not in ("same-origin", "none"):
             return self.refuse(peer, what, Refusal(HTTPStatus.FORBIDDEN, "a request of another site "
-                                                   f"(Sec-Fetch-Site {headers.get('Sec-Fetch-Site')})"))
+                                                   f"(Sec-Fetch-Site {headers.get('Sec-Fetch-Site')!r})"))
         return None
 
     def presented(self, headers: Mapping[str, str] | Any, target: str) -> tuple[str | None, str | None]:

@@ -73,6 +73,12 @@ def new_token() -> str:
     return secrets.token_urlsafe(TOKEN_BYTES)
 
 
+def token_fingerprint(token: str) -> str:
+    """What names a token in a log without giving it away: ``sha256:`` and the first 16 hex
+    digits of its SHA-256 (64 bits: enough to tell two tokens apart, nothing to guess it by)."""
+    return "sha256:" + hashlib.sha256(token.encode("utf-8")).hexdigest()[:16]
+
+
 def check_token_text(token: str, where: str = "the token") -> str:
     """``token`` if it is a usable pairing token, else a :class:`PairingError` saying why."""
     if len(token) < MIN_TOKEN_CHARS:

@@ -37,7 +37,7 @@ from typing import Any, Final
 
 from ..core.errors import NptsRollError, OutputError, ParameterError
 from ..io import topics
-from .access import Admitted, Gate
+from .access import Admitted, Gate, loggable
 from .foxglove_server import CLIENT_TIMEOUT_S, MAX_CLIENTS, SUBPROTOCOLS, Admission, Channel, FoxgloveServer
 from .pairing import Pairing
 from .views import JSON_CHANNELS, DashboardState, Published, Thresholds, ros2msg_schema, schema_of
@@ -86,7 +86,8 @@ def check_port_free(host: str, port: int, what: str) -> None:
 
 
 def _stderr(line: str) -> None:
-    print(f"npts-roll dashboard: {line}", file=sys.stderr, flush=True)
+    # Escaped once more at the console itself: no line of the dashboard's carries a control character.
+    print(f"npts-roll dashboard: {loggable(line, 2000)}", file=sys.stderr, flush=True)
 
 
 @dataclass(frozen=True)

@@ -466,3 +466,34 @@ def test_no_client_writes_a_control_character_or_a_line_of_its_own_into_the_cons
     # ... and every line is the dashboard's own: none that a client started.
     assert all(line.startswith("npts-roll dashboard: ") for line in console.splitlines() if line), console[-2000:]
     assert "evil.example/#token" not in console
+
+
+# --- the review's findings ---------------------------------------------------------------------------
+
+
+def test_the_page_may_connect_to_its_own_websocket_only_and_nothing_is_cached(paired: Paired) -> None:
+    conn = http.client.HTTPSConnection("127.0.0.1", paired.d.port, timeout=10, context=paired.client_ssl)
+    for path in ("/", "/app.js", "/config.json", "/ca.html"):
+        conn.request("GET", path, headers={"Host": f"localhost:{paired.d.port}"})
+        answer = conn.getresponse()
+        answer.read()
+        assert answer.getheader("Cache-Control") == "no-store", path
+        if answer.status == 200:
+            csp = dict(d.strip().split(" ", 1) for d in answer.getheader("Content-Security-Policy", "").split(";"))
+            assert csp["connect-src"].split() == ["'self'", f"wss://localhost:{paired.d.foxglove_port}"], csp
+
+
+def test_deeply_nested_json_from_a_paired_client_gets_a_status_and_no_traceback(
+        paired: Paired, capfd: pytest.CaptureFixture[str]) -> None:
+    with wss(paired, f"?token={paired.token}") as ws:
+        ws.send("[" * 30_000 + "]" * 30_000)  # within the 64 KiB frame limit, past the parser's depth
+        deadline = time.monotonic() + 10
+        while True:
+            frame = ws.recv(timeout=max(0.1, deadline - time.monotonic()))
+            if isinstance(frame, str) and json.loads(frame)["op"] == "status":
+                break
+        assert "nested too deeply" in json.loads(frame)["message"]
+        ws.send(json.dumps({"op": "unsubscribe", "subscriptionIds": [5]}))  # still served
+        assert json.loads(ws.recv(timeout=10))["op"] == "status"
+    out, err = capfd.readouterr()
+    assert "Traceback" not in out + err and "RecursionError" not in out + err

@@ -485,3 +485,53 @@ def test_a_certificate_for_the_served_addresses_is_accepted_on_loopback(tmp_path
     with _tls_server(server_ssl_context(m)) as (port, _):
         for name in ("localhost", "127.0.0.1", socket.gethostname()):
             assert _handshake(port, client, name) == b"ok"
+
+
+def _signed_by_the_ca(m: object, tmp_path: Path, name: str) -> ssl.SSLContext:
+    """A server context with a certificate for ``name`` that the local CA's key signs, as whoever
+    took the key from the state directory would make one."""
+    state = Path(m.ca_cert_path).parent  # type: ignore[attr-defined]
+    ca = _cert(state / "ca.pem")
+    ca_key = serialization.load_pem_private_key((state / "ca-key.pem").read_bytes(), password=None)
+    key = ec.generate_private_key(ec.SECP256R1())
+    try:
+        san: x509.GeneralName = x509.IPAddress(ipaddress.ip_address(name))
+    except ValueError:
+        san = x509.DNSName(name)
+    now = dt.datetime.now(dt.UTC)
+    cert = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "rogue server")]))
+            .issuer_name(ca.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=30))
+            .add_extension(x509.SubjectAlternativeName([san]), critical=False)
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
+            .sign(ca_key, hashes.SHA256()))  # type: ignore[arg-type]
+    cert_path, key_path = tmp_path / f"rogue-{name}.pem", tmp_path / f"rogue-{name}-key.pem"
+    cert_path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    key_path.write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                           serialization.NoEncryption()))
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    ctx.load_cert_chain(cert_path, key_path)
+    return ctx
+
+
+def test_the_local_ca_vouches_for_local_names_and_the_addresses_served_only(tmp_path: Path) -> None:
+    m = local_tls(tmp_path / "state", HOSTS)
+    assert m.ca_cert_path is not None
+    constraints = _cert(m.ca_cert_path).extensions.get_extension_for_class(x509.NameConstraints)
+    assert constraints.critical  # a client that does not know the extension must refuse the CA, not ignore it
+    trusting = ssl.create_default_context(cafile=str(m.ca_cert_path))
+    # OpenSSL, as the client, enforces the constraints (RFC 5280 sec. 4.2.1.10) on any chain.
+    for name, vouched in (("localhost", True), ("tablet-link.local", True), ("10.42.0.1", True), ("vm-test", True),
+                          ("192.0.2.7", True), ("evil.example", False), ("vm-test.evil.example", False),
+                          ("8.8.8.8", False), ("192.0.2.8", False)):
+        with _tls_server(_signed_by_the_ca(m, tmp_path, name)) as (port, _):
+            if vouched:
+                assert _handshake(port, trusting, name) == b"ok", name
+            else:
+                with pytest.raises(ssl.SSLCertVerificationError, match="certificate verify failed"):
+                    _handshake(port, trusting, name)
+    # A name served later that the CA may not vouch for: said, with the ways out.
+    assert local_tls(tmp_path / "state", [*HOSTS, "10.1.2.3", "tablet.local"]).ca_fingerprint_sha256 == \
+        m.ca_fingerprint_sha256
+    with pytest.raises(TlsError, match=r"may vouch only .* site\.example .*--tls-cert"):
+        local_tls(tmp_path / "state", [*HOSTS, "site.example"])

@@ -176,7 +176,7 @@ class Dashboard:
                                     session_ttl_s=self.link.session_ttl_s,
                                     actions={TRIP_END_PATH: (TRIP_END_ACTION, self._end_trip_action)}
                                     if end_trip is not None else None,
-                                    ws_port=lambda: self._foxglove.port, log=log)
+                                    log=log)
         self._started_s = time.time()
         self._running = False
         if self.link.pairing is not None:

@@ -199,6 +199,56 @@ def site_tls(cert: Path, key: Path, *, now: dt.datetime | None = None) -> TlsMat
 
 # -- the local CA ---------------------------------------------------------------------------
 
+#: What the local CA may vouch for besides the exact names and addresses served when it was made
+#: (its nameConstraints, RFC 5280 sec. 4.2.1.10): ``localhost`` and mDNS names (``.local``,
+#: RFC 6762); loopback, private (RFC 1918), shared (RFC 6598), link-local and unique-local IPv6
+#: (RFC 4193) addresses. No public name or address: whoever got the CA's key could not pose as
+#: another site to a tablet that installed it.
+LOCAL_DOMAINS: Final = ("localhost", "local")
+LOCAL_RANGES: Final = ("127.0.0.0/8", "10.0.0.0/8", "172.16.0.0/12", "192.168.0.0/16", "100.64.0.0/10",
+                       "169.254.0.0/16", "::1/128", "fc00::/7", "fe80::/10")
+
+
+def _name_constraints(names: list[x509.GeneralName]) -> x509.NameConstraints:
+    permitted: list[x509.GeneralName] = [x509.DNSName(d) for d in LOCAL_DOMAINS]
+    permitted += [x509.IPAddress(ipaddress.ip_network(r)) for r in LOCAL_RANGES]
+    for name in names:
+        if isinstance(name, x509.DNSName):
+            if not _permitted(name, permitted):
+                permitted.append(name)
+        elif isinstance(name, x509.IPAddress) and not _permitted(name, permitted):
+            ip = name.value
+            permitted.append(x509.IPAddress(ipaddress.ip_network(f"{ip}/{ip.max_prefixlen}")))
+    return x509.NameConstraints(permitted_subtrees=permitted, excluded_subtrees=None)
+
+
+def _permitted(name: x509.GeneralName, permitted: Sequence[x509.GeneralName]) -> bool:
+    """Whether ``name`` falls within one of the ``permitted`` subtrees (RFC 5280 sec. 4.2.1.10)."""
+    for tree in permitted:
+        if isinstance(name, x509.DNSName) and isinstance(tree, x509.DNSName):
+            value, base = name.value.lower(), tree.value.lower().lstrip(".")
+            if value == base or value.endswith("." + base):
+                return True
+        elif isinstance(name, x509.IPAddress) and isinstance(tree, x509.IPAddress):
+            network = tree.value
+            if isinstance(network, (ipaddress.IPv4Network, ipaddress.IPv6Network)) and name.value in network:
+                return True
+    return False
+
+
+def _check_ca_reach(ca: x509.Certificate, names: list[x509.GeneralName], state_dir: Path) -> None:
+    """TlsError when the CA's name constraints leave out a name or address to be served."""
+    try:
+        constraints = ca.extensions.get_extension_for_class(x509.NameConstraints).value
+    except x509.ExtensionNotFound:
+        return  # a CA made before constraints: it vouches for any name, as it always did
+    outside = [str(n.value) for n in names if not _permitted(n, constraints.permitted_subtrees or [])]
+    if outside:
+        raise TlsError(f"the local CA of {state_dir} may vouch only for the names and addresses it was made for, and "
+                       f"{', '.join(outside)} is not one: give the dashboard a certificate of the site's own "
+                       f"(--tls-cert/--tls-key), or move {state_dir} aside to make a new CA (every tablet must then "
+                       "install it again)")
+
 
 def _normal_hosts(hosts: Sequence[str]) -> list[x509.GeneralName]:
     """subjectAltName entries of ``hosts``: an address as iPAddress, anything else as dNSName;
@@ -301,7 +351,8 @@ def _locked(state_dir: Path) -> Iterator[None]:
         os.close(fd)
 
 
-def _make_ca(state_dir: Path, at: dt.datetime) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+def _make_ca(state_dir: Path, at: dt.datetime,
+             names: list[x509.GeneralName]) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
     key = ec.generate_private_key(ec.SECP256R1())
     # The host name in the CA's name tells a tablet's certificate list which machine it trusts.
     name = x509.Name([
@@ -320,6 +371,7 @@ def _make_ca(state_dir: Path, at: dt.datetime) -> tuple[x509.Certificate, ec.Ell
                                      crl_sign=True, encipher_only=False, decipher_only=False), critical=True)
         .add_extension(ski, critical=False)
         .add_extension(x509.AuthorityKeyIdentifier.from_issuer_subject_key_identifier(ski), critical=False)
+        .add_extension(_name_constraints(names), critical=True)
         .sign(key, hashes.SHA256())
     )
     _write_atomic(state_dir / CA_KEY, _key_pem(key), 0o600)
@@ -381,7 +433,9 @@ def _issue_server(state_dir: Path, ca: x509.Certificate, ca_key: CertificateIssu
     key = ec.generate_private_key(ec.SECP256R1())
     subject = x509.Name([
         x509.NameAttribute(NameOID.ORGANIZATION_NAME, "npts-roll dashboard"),
-        x509.NameAttribute(NameOID.COMMON_NAME, str(names[0].value)[:64]),
+        # Not a host name: the names are in subjectAltName alone, and a common name that looks like
+        # one (an address) would be held to the CA's DNS name constraints by OpenSSL and fail.
+        x509.NameAttribute(NameOID.COMMON_NAME, "npts-roll dashboard server"),
     ])
     ca_ski = ca.extensions.get_extension_for_class(x509.SubjectKeyIdentifier).value
     not_before = max(at - BACKDATE, ca.not_valid_before_utc)
@@ -424,7 +478,8 @@ def local_tls(state_dir: Path, hosts: Sequence[str], *, now: dt.datetime | None 
     try:
         with _locked(state_dir):
             loaded = _load_ca(state_dir, at)
-            ca, ca_key = loaded if loaded is not None else _make_ca(state_dir, at)
+            ca, ca_key = loaded if loaded is not None else _make_ca(state_dir, at, wanted)
+            _check_ca_reach(ca, wanted, state_dir)
             if loaded is None or not _server_reusable(state_dir, ca, wanted, at):
                 _issue_server(state_dir, ca, ca_key, wanted, at)
     except OSError as exc:

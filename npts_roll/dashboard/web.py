@@ -242,12 +242,13 @@ class StaticServer:
     def _csp(self, request: web.BaseRequest) -> str:
         """The page may load only its own files and talk only to its own Foxglove WebSocket: the
         host it was loaded from (the Host header, already checked against the allow-list), the
-        WebSocket's port, ws or wss as the page."""
+        port ``/config.json`` tells the page, ws or wss as the page."""
         connect = "'self'"
         host = host_name(request.headers.get("Host") or "")
-        if host is not None and self._ws_port is not None:
-            with contextlib.suppress(Exception):  # the WebSocket not running yet: the page's own origin only
-                connect += f" {'wss' if self.tls else 'ws'}://{url_host(host)}:{self._ws_port()}"
+        with contextlib.suppress(Exception):  # the WebSocket not running yet: the page's own origin only
+            port = self._ws_port() if self._ws_port is not None else self._config().get("foxglove_port")
+            if host is not None and isinstance(port, int):
+                connect += f" {'wss' if self.tls else 'ws'}://{url_host(host)}:{port}"
         return CSP.format(connect=connect)
 
     def _refuse(self, refusal: Refusal, retry_after_s: float | None = None) -> web.Response:

@@ -299,3 +299,59 @@ def test_a_sites_own_certificate_serves_tls_and_its_names_pass_the_host_check(tm
         assert status("other.example") == 403
     finally:
         assert proc.stop(signal.SIGTERM) == 143, proc.output
+
+
+def test_a_paired_cookie_opens_the_dashboard_again_after_a_restart_until_a_rotation(tmp_path: Path) -> None:
+    token_file, state = tmp_path / "token", tmp_path / "state"
+    cmd = [sys.executable, "-m", "npts_roll.cli.main", "dashboard", "--namespace", f"/restart_{os.getpid()}",
+           "--port", "0", "--foxglove-port", "0", "--require-pairing", "--state-dir", str(state),
+           "--token-file", str(token_file), "--nice", "0"]
+
+    def started() -> tuple[NodeProcess, int, int]:
+        proc = NodeProcess(cmd)
+        proc.wait_for("a client without a browser presents the token")
+        ports = re.search(r"page https://127\.0\.0\.1:(\d+)/ ; Foxglove wss://127\.0\.0\.1:(\d+)", proc.output)
+        assert ports is not None, proc.output
+        return proc, int(ports[1]), int(ports[2])
+
+    def request(port: int, method: str, path: str, body: bytes | None = None,
+                headers: dict[str, str] | None = None) -> http.client.HTTPResponse:
+        conn = http.client.HTTPSConnection("127.0.0.1", port, timeout=10, context=context)
+        conn.request(method, path, body=body, headers=headers or {})
+        return conn.getresponse()
+
+    proc, page, _ = started()
+    context = ssl.create_default_context(cafile=state / "ca.pem")  # the CA the dashboard made
+    try:
+        answer = request(page, "POST", "/pair", token_file.read_text().strip().encode(),
+                         {"X-Npts-Roll-Device": "tablet 3"})
+        assert answer.status == 204
+        cookie = answer.getheader("Set-Cookie", "").split(";")[0]
+        assert request(page, "GET", "/config.json", headers={"Cookie": cookie}).status == 200
+    finally:
+        assert proc.stop(signal.SIGTERM) == 143, proc.output
+    saved = (state / "sessions.json").read_text()
+    assert "tablet 3" in saved and cookie.split("=", 1)[1] not in saved  # the store holds no credential
+    assert (state / "session-key").stat().st_mode & 0o077 == 0
+    proc, page, foxglove = started()
+    try:
+        # The restarted dashboard knows the device: its cookie opens the page's data and the WebSocket.
+        config = request(page, "GET", "/config.json", headers={"Cookie": cookie})
+        assert config.status == 200 and json.loads(config.read())["credential"] == "session"
+        diagnostics = json.loads(request(page, "GET", "/diagnostics", headers={"Cookie": cookie}).read())
+        assert [s["device"] for s in diagnostics["sessions"]] == ["tablet 3"]
+        with connect(f"wss://127.0.0.1:{foxglove}/", ssl=context, subprotocols=["foxglove.websocket.v1"],  # type: ignore[list-item]
+                     additional_headers={"Cookie": cookie}, open_timeout=20) as ws:
+            assert json.loads(ws.recv(timeout=10))["op"] == "serverInfo"
+        # A forged cookie (another signature) is not a session.
+        forged = cookie[:-3] + ("AAA" if not cookie.endswith("AAA") else "BBB")
+        assert request(page, "GET", "/config.json", headers={"Cookie": forged}).status == 401
+        proc.proc.send_signal(signal.SIGHUP)
+        proc.wait_for("SIGHUP: a new pairing token")
+        deadline = time.monotonic() + 20
+        while request(page, "GET", "/config.json", headers={"Cookie": cookie}).status != 401:
+            assert time.monotonic() < deadline, "the rotation did not revoke the session"
+            time.sleep(0.2)
+    finally:
+        assert proc.stop(signal.SIGTERM) == 143, proc.output
+    assert "tablet 3" not in (state / "sessions.json").read_text()

@@ -89,8 +89,8 @@ def add_dashboard_arguments(parser: argparse.ArgumentParser) -> None:
                         help="where the local CA and server certificate are kept (default "
                         "$XDG_STATE_HOME/npts-roll or ~/.local/state/npts-roll)")
     parser.add_argument("--token-file", type=Path, default=None, metavar="FILE",
-                        help="keep the pairing token in FILE (0600; made when missing), so paired devices stay "
-                        "paired across restarts")
+                        help="keep the pairing token in FILE (0600; made when missing), and the paired devices' "
+                        "sessions in --state-dir, so paired devices stay paired across restarts")
     parser.add_argument("--rotate-token", action="store_true",
                         help="make a new pairing token (into --token-file): every device pairs again")
     parser.add_argument("--show-token", action="store_true",
@@ -152,10 +152,13 @@ def build_link(args: argparse.Namespace) -> tuple[Link, Any, list[str]]:
             token = pairing.new_token()
     elif args.rotate_token:
         raise ParameterError("--rotate-token: there is no pairing token on loopback (give --token-file)")
+    # With a kept token, the paired devices are kept too (signed sessions in the state directory).
+    store = (pairing.SessionStore(args.state_dir or default_state_dir())
+             if token is not None and args.token_file is not None else None)
     link = Link(
         hosts=tuple(hosts), allow_origins=tuple(args.allow_origin),
         ssl_context=tls.server_ssl_context(material) if material is not None else None,
-        pairing=pairing.Pairing(token) if token is not None else None,
+        pairing=pairing.Pairing(token, store=store) if token is not None else None,
         ca_pem=material.ca_cert_path.read_bytes() if material is not None and material.ca_cert_path else None,
         ca_fingerprint_sha256=material.ca_fingerprint_sha256 if material is not None else None,
         insecure=network and args.insecure, max_clients=args.max_clients, client_timeout_s=args.client_timeout)

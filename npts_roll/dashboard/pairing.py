@@ -28,6 +28,7 @@ import hashlib
 import hmac
 import io
 import ipaddress
+import json
 import logging
 import os
 import secrets
@@ -42,6 +43,7 @@ from typing import Final
 from urllib.parse import parse_qs, quote, urlsplit, urlunsplit
 
 import segno
+from itsdangerous import BadData, URLSafeSerializer
 
 from ..core.errors import NptsRollError
 
@@ -219,6 +221,79 @@ class Session:
     end: float
 
 
+class SessionStore:
+    """Paired devices kept across restarts: ``sessions.json`` (id, device, paired, end, all wall
+    clock; no secret) and ``session-key`` (the key cookies are signed with) in a state directory,
+    both 0600, each written through a temporary file and a rename. The sessions hold only while
+    the pairing token is the one they were opened under (its fingerprint is kept with them)."""
+
+    def __init__(self, state_dir: Path) -> None:
+        self.dir = Path(state_dir)
+        self.sessions_path = self.dir / "sessions.json"
+        self.key_path = self.dir / "session-key"
+
+    def _write(self, path: Path, data: bytes) -> None:
+        self.dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+            try:
+                os.write(fd, data)
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            os.replace(tmp, path)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            raise PairingError(f"cannot write {path}: {exc.strerror}") from None
+
+    def key(self, *, new: bool = False) -> bytes:
+        """The signing key (32 random bytes), made when missing or ``new``."""
+        if not new:
+            try:
+                st = self.key_path.lstat()
+                if stat.S_ISREG(st.st_mode) and not st.st_mode & 0o077:
+                    text = self.key_path.read_text(encoding="ascii").strip()
+                    if len(text) == 64:
+                        return bytes.fromhex(text)
+                log.warning("%s is not a private 64-hex-digit key: a new one is made (devices pair again)",
+                            self.key_path)
+            except (FileNotFoundError, ValueError, UnicodeDecodeError):
+                pass
+        key = secrets.token_bytes(32)
+        self._write(self.key_path, key.hex().encode("ascii") + b"\n")
+        return key
+
+    def load(self, token_fingerprint_now: str, wall_now: float) -> list[Session]:
+        """The sessions saved under the current token that have not ended (end in wall-clock time)."""
+        try:
+            document = json.loads(self.sessions_path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            return []
+        except (OSError, ValueError, UnicodeDecodeError) as exc:
+            log.warning("%s cannot be read (%s): devices pair again", self.sessions_path, exc)
+            return []
+        if not isinstance(document, dict) or document.get("token") != token_fingerprint_now:
+            return []  # another token: its sessions were revoked with it
+        out: list[Session] = []
+        for entry in document.get("sessions", []) if isinstance(document.get("sessions"), list) else []:
+            try:
+                session = Session(str(entry["id"]), device_name(str(entry["device"])), float(entry["paired"]),
+                                  float(entry["end"]))
+            except (KeyError, TypeError, ValueError):
+                continue
+            if session.end > wall_now and len(session.id) <= 64:
+                out.append(session)
+        return out
+
+    def save(self, token_fingerprint_now: str, sessions: list[Session]) -> None:
+        document = {"token": token_fingerprint_now,
+                    "sessions": [{"id": s.id, "device": s.name, "paired": s.opened_s, "end": s.end} for s in sessions]}
+        self._write(self.sessions_path, json.dumps(document, indent=1).encode("utf-8"))
+
+
 @dataclass
 class _PeerRecord:
     """One peer's recent wrong tokens, its hold-off (clock time) and how many it has earned."""
@@ -251,7 +326,7 @@ class Pairing:
     def __init__(self, token: str, *, session_ttl_s: float = 12 * 3600.0, clock: Callable[[], float] = time.monotonic,
                  max_failures_per_peer: int = 10, window_s: float = 60.0, hold_off_s: float = 60.0,
                  max_hold_off_s: float = 900.0, max_peers: int = 4096, max_sessions: int = 64,
-                 on_failure: FailureHook | None = None) -> None:
+                 on_failure: FailureHook | None = None, store: SessionStore | None = None) -> None:
         for name, value in (("session_ttl_s", session_ttl_s), ("window_s", window_s), ("hold_off_s", hold_off_s)):
             if not value > 0:
                 raise PairingError(f"{name} must be positive, not {value}")
@@ -262,6 +337,11 @@ class Pairing:
             if count < 1:
                 raise PairingError(f"{name} must be at least 1, not {count}")
         self._digest = _digest(check_token_text(token))
+        self._token_fingerprint = token_fingerprint(token)
+        self._store = store
+        # Cookie values are session ids signed with this key (itsdangerous, HMAC-SHA1 over a
+        # derived key); kept in the state directory with a store, so sessions survive a restart.
+        self._key = store.key() if store is not None else secrets.token_bytes(32)
         self.session_ttl_s = float(session_ttl_s)
         self._clock = clock
         self.max_failures_per_peer = max_failures_per_peer
@@ -274,12 +354,17 @@ class Pairing:
         self._lock = threading.Lock()
         #: peer key -> its recent wrong tokens and hold-off.
         self._peers: OrderedDict[str, _PeerRecord] = OrderedDict()
-        #: digest of a session value -> its device and end (clock time); insertion order is age.
-        self._sessions: OrderedDict[bytes, Session] = OrderedDict()
+        #: session id -> its device and end (clock time); insertion order is age.
+        self._sessions: OrderedDict[str, Session] = OrderedDict()
         self._opened = 0
         #: Incremented at each rotation: a connection admitted on the token holds the one it saw.
         self.generation = 0
         self._listeners: list[Callable[[], None]] = []
+        if store is not None:
+            now, wall = self._clock(), time.time()
+            for session in store.load(self._token_fingerprint, wall)[-max_sessions:]:
+                self._sessions[session.id] = Session(session.id, session.name, session.opened_s,
+                                                     now + min(session.end - wall, self.session_ttl_s))
         #: Counters for diagnostics.
         self.wrong_count = 0
         self.rate_limited_count = 0
@@ -348,9 +433,24 @@ class Pairing:
         digest = _digest(check_token_text(new_token))
         with self._lock:
             self._digest = digest
+            self._token_fingerprint = token_fingerprint(new_token)
             self.generation += 1
             self._sessions.clear()
+            # A new signing key too: no cookie of before verifies, whatever a store still holds.
+            self._key = self._store.key(new=True) if self._store is not None else secrets.token_bytes(32)
+            self._save()
         self._revoked()
+
+    def _signer(self) -> URLSafeSerializer:
+        return URLSafeSerializer(self._key, salt="npts-roll dashboard session")
+
+    def _save(self) -> None:
+        """Write the open sessions to the store (under the lock)."""
+        if self._store is None:
+            return
+        now, wall = self._clock(), time.time()
+        self._store.save(self._token_fingerprint, [Session(s.id, s.name, s.opened_s, wall + (s.end - now))
+                                                   for s in self._sessions.values() if s.end > now])
 
     def token_check(self) -> Callable[[], bool]:
         """For a connection admitted on the token now: whether that token is still the pairing
@@ -372,31 +472,37 @@ class Pairing:
         """A new session for a device (``name``, cut to :data:`MAX_DEVICE_NAME_CHARS` printable
         characters; a made-up one when empty): the cookie value to hand to a client that showed
         the right token."""
-        value = secrets.token_urlsafe(TOKEN_BYTES)
         with self._lock:
             now = self._clock()
-            for digest, session in list(self._sessions.items()):
+            for session_id, session in list(self._sessions.items()):
                 if session.end <= now:
-                    del self._sessions[digest]
+                    del self._sessions[session_id]
             while len(self._sessions) >= self.max_sessions:
                 self._sessions.popitem(last=False)
             self._opened += 1
-            session_id = secrets.token_hex(4)
+            session_id = secrets.token_hex(8)
             label = device_name(name) or f"device {self._opened}"
-            self._sessions[_digest(value)] = Session(session_id, label, time.time(), now + self.session_ttl_s)
+            self._sessions[session_id] = Session(session_id, label, time.time(), now + self.session_ttl_s)
+            value = self._signer().dumps(session_id)
+            self._save()
         return value
 
     def session_of(self, value: str | None) -> Session | None:
-        """The open session of cookie value ``value`` (not expired, not revoked), else None."""
+        """The open session of cookie value ``value`` (its signature good, not expired, not
+        revoked), else None."""
         if not value or len(value) > MAX_TOKEN_CHARS:
             return None
-        digest = _digest(value)
         with self._lock:
-            session = self._sessions.get(digest)
+            try:
+                session_id = self._signer().loads(value)
+            except BadData:
+                return None
+            session = self._sessions.get(session_id) if isinstance(session_id, str) else None
             if session is None:
                 return None
             if self._clock() >= session.end:
-                del self._sessions[digest]
+                del self._sessions[session_id]
+                self._save()
                 return None
             return session
 
@@ -409,14 +515,16 @@ class Pairing:
         def open_now() -> bool:
             now = self._clock()
             with self._lock:
-                return any(s.id == session_id and s.end > now for s in self._sessions.values())
+                session = self._sessions.get(session_id)
+                return session is not None and session.end > now
         return open_now
 
     def revoke(self, session_id: str) -> Session | None:
         """End the session of id ``session_id`` (a lost tablet); the revoked session, or None."""
         with self._lock:
-            digest = next((d for d, s in self._sessions.items() if s.id == session_id), None)
-            session = self._sessions.pop(digest) if digest is not None else None
+            session = self._sessions.pop(session_id, None)
+            if session is not None:
+                self._save()
         if session is not None:
             self._revoked()
         return session
@@ -431,8 +539,11 @@ class Pairing:
 
     def close_session(self, value: str) -> None:
         """End one session (a page's "unpair")."""
+        found = self.session_of(value)
         with self._lock:
-            session = self._sessions.pop(_digest(value), None)
+            session = self._sessions.pop(found.id, None) if found is not None else None
+            if session is not None:
+                self._save()
         if session is not None:
             self._revoked()
 

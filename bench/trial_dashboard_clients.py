@@ -20,6 +20,19 @@ the node's p50/p99 latency and CPU with the dashboard against the node alone, si
 
 DDS stays on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) on its own domain
 (ROS_DOMAIN_ID, default 66); every subprocess inherits both.
+
+``--attack cookie|tokens|slow`` is the trial of docs/security.md ("Under attack"), without the
+node: a dashboard in network mode (TLS by a local CA in a temporary directory, pairing) in this
+process logs ``--rate`` messages a second on one topic; a paired client in a subprocess reads them
+and counts them second by second; an attacker in another subprocess, for ``--seconds``, sends
+handshakes with 8 kB (WebSocket) and 32 kB (``/config.json``) of escaped quotes in ``Cookie`` 20
+a second (``cookie``), wrong tokens from rotating 127.0.0.0/8 addresses two a second and 100 from
+one (``tokens``), or holds 5000 slow connections on each port (``slow``). Halfway, a new paired
+client connects (its time printed), and with ``tokens`` the right token is tried on both ports.
+Then a rotation: the bytes the reader gets after it. Printed: the rate each second, the targets
+and whether each is met.
+
+    .venv/bin/python bench/trial_dashboard_clients.py --attack cookie --seconds 30
 """
 
 from __future__ import annotations
@@ -199,9 +212,200 @@ class WithDashboard:
         self.dashboard.stop()
 
 
+# --- the attacks -----------------------------------------------------------------------------------
+
+COOKIE_8K = 'a="' + '\\"' * 3990 + '"'
+
+
+def _tls_request(port: int, request: bytes, ca: str, source: str = "127.0.0.1") -> bytes:
+    import ssl
+
+    ctx = ssl.create_default_context(cafile=ca)
+    with socket.create_connection(("127.0.0.1", port), timeout=10, source_address=(source, 0)) as raw, \
+            ctx.wrap_socket(raw, server_hostname="127.0.0.1") as conn:
+        conn.sendall(request)
+        try:
+            return conn.recv(64)
+        except OSError:
+            return b""
+
+
+def _ws_request(query: str, headers: str = "") -> bytes:
+    return (f"GET /{query} HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+            "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n"
+            f"Sec-WebSocket-Protocol: {SUBPROTOCOL}\r\n{headers}\r\n").encode()
+
+
+def run_attacker(kind: str, page: int, ws: int, ca: str, seconds: float) -> None:
+    """One attack for ``seconds``, each attempt in a thread of its own (at most 64 at once)."""
+    slots = threading.BoundedSemaphore(64)
+    t0 = time.monotonic()
+
+    def fire(fn: Any, *a: Any) -> None:
+        if not slots.acquire(timeout=1):
+            return
+
+        def go() -> None:
+            try:
+                fn(*a)
+            except OSError:
+                pass
+            finally:
+                slots.release()
+
+        threading.Thread(target=go, daemon=True).start()
+
+    if kind == "slow":
+        held: list[socket.socket] = []
+        for i in range(5000):
+            for port in (page, ws):
+                try:
+                    s = socket.create_connection(("127.0.0.1", port), timeout=5,
+                                                 source_address=(f"127.1.{i // 250}.{1 + i % 250}", 0))
+                    s.sendall(b"\x16\x03\x01\x00")
+                    held.append(s)
+                except OSError:
+                    pass
+            if time.monotonic() - t0 > seconds:
+                break
+        print(f"held {len(held)}", flush=True)
+        time.sleep(max(0.0, t0 + seconds - time.monotonic()))
+        return
+    i = 0
+    while time.monotonic() - t0 < seconds:
+        if kind == "cookie":
+            fire(_tls_request, ws, _ws_request("", f"Cookie: {COOKIE_8K}\r\n"), ca)
+            if i % 2 == 0:
+                fire(_tls_request, page, f"GET /config.json HTTP/1.1\r\nHost: 127.0.0.1\r\nCookie: {COOKIE_8K * 4}"
+                     "\r\n\r\n".encode(), ca)
+            period = 0.05
+        else:
+            fire(_tls_request, ws, _ws_request(f"?token=wrong{i:06d}" + "x" * 30), ca, f"127.2.{i // 250 % 250}.{1 + i % 250}")
+            if i < 100:
+                fire(_tls_request, ws, _ws_request(f"?token=again{i:06d}" + "x" * 30), ca, "127.3.0.1")
+            period = 0.5
+        i += 1
+        time.sleep(max(0.0, t0 + i * period - time.monotonic()))
+
+
+def run_reader(ws: int, ca: str, token: str, seconds: float, topic: str) -> None:
+    """The paired client: per-second counts of data frames, as one JSON line."""
+    import ssl
+
+    from websockets.sync.client import connect
+
+    counts: list[int] = []
+    ctx = ssl.create_default_context(cafile=ca)
+    with connect(f"wss://127.0.0.1:{ws}/?token={token}", ssl=ctx, subprotocols=[SUBPROTOCOL],  # type: ignore[list-item]
+                 open_timeout=20) as conn:
+        while True:
+            frame = conn.recv(timeout=20)
+            if isinstance(frame, str) and json.loads(frame)["op"] == "advertise":
+                channel = next(c["id"] for c in json.loads(frame)["channels"] if c["topic"] == topic)
+                break
+        conn.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": channel}]}))
+        print("subscribed", flush=True)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            try:
+                frame = conn.recv(timeout=0.5)
+            except TimeoutError:
+                continue
+            except Exception:
+                break
+            if isinstance(frame, bytes):
+                k = int(time.monotonic() - t0)
+                counts += [0] * (k + 1 - len(counts))
+                counts[k] += 1
+    print(json.dumps(counts), flush=True)
+
+
+def run_attack_trial(args: argparse.Namespace) -> int:
+    import ssl
+    import subprocess
+    import tempfile
+
+    from npts_roll.dashboard import pairing, tls
+    from npts_roll.dashboard.server import Dashboard, Link
+
+    ns, hosts = "/trial_attack", ["127.0.0.1", "localhost"]
+    topic = f"{ns}/npts/state"
+    with tempfile.TemporaryDirectory() as tmp:
+        material = tls.local_tls(Path(tmp) / "state", hosts)
+        ca = str(material.ca_cert_path)
+        token = pairing.new_token()
+        link = Link(hosts=tuple(hosts), ssl_context=tls.server_ssl_context(material), pairing=pairing.Pairing(token))
+        lines: list[str] = []
+        with Dashboard(namespace=ns, host="127.0.0.1", port=0, foxglove_port=0, link=link, log=lines.append) as d:
+            me = [sys.executable, __file__, "--port", str(d.foxglove_port), "--ca", ca]
+            total = args.seconds + 4.0
+            reader = subprocess.Popen([*me, "--role", "reader", "--token", token, "--seconds", str(total),
+                                       "--topic", topic], stdout=subprocess.PIPE, text=True)
+            assert reader.stdout is not None
+            reader.stdout.readline()  # subscribed
+            stop = threading.Event()
+
+            def produce() -> None:
+                n, t0 = 0, time.monotonic()
+                while not stop.is_set():
+                    n += 1
+                    d.on_message(topic, topics.JOINT_STATE_TYPE, b"\x00\x01\x00\x00" + n.to_bytes(8, "little"), n)
+                    pause = t0 + n / args.rate - time.monotonic()
+                    if pause > 0:
+                        time.sleep(pause)
+
+            producer = threading.Thread(target=produce, daemon=True)
+            producer.start()
+            time.sleep(2.0)  # the rate before the attack
+            attacker = subprocess.Popen([*me, "--role", "attacker", "--attack", args.attack, "--page-port",
+                                         str(d.port), "--seconds", str(args.seconds)] if args.attack != "none"
+                                        else [sys.executable, "-c", f"import time; time.sleep({args.seconds})"])
+            time.sleep(args.seconds / 2)
+            ctx = ssl.create_default_context(cafile=ca)
+            from websockets.sync.client import connect
+
+            t_new = time.monotonic()
+            with connect(f"wss://127.0.0.1:{d.foxglove_port}/?token={token}", ssl=ctx, subprotocols=[SUBPROTOCOL],  # type: ignore[list-item]
+                         open_timeout=20) as newcomer:
+                newcomer.recv(timeout=20)
+            joined_s = time.monotonic() - t_new
+            right = [_tls_request(d.foxglove_port, _ws_request(f"?token={token}"), ca, "127.2.0.1")[:12],
+                     _tls_request(d.port, f"POST /pair HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: {len(token)}"
+                                  f"\r\n\r\n{token}".encode(), ca, "127.2.0.1")[:12]]
+            guards = {"page": d._static.guard, "ws": d._foxglove._guard}
+            held = {k: (g.open_connections if g is not None else -1) for k, g in guards.items()}
+            threads = threading.active_count()
+            attacker.wait(timeout=args.seconds + 60)
+            time.sleep(1.0)
+            stop.set()
+            producer.join(timeout=10)
+            out, _ = reader.communicate(timeout=total + 60)
+    counts = json.loads(out.strip().splitlines()[-1])
+    during = counts[3:3 + int(args.seconds) - 1]
+    least, mean = min(during), sum(during) / len(during)
+    print(f"load average at the end: {Path('/proc/loadavg').read_text().strip()}")
+    print(f"attack {args.attack} for {args.seconds:g} s; the paired stream, messages per second "
+          f"(logged {args.rate:g}/s): {' '.join(map(str, counts))}")
+    print(f"during the attack: mean {mean:.0f}/s ({100 * mean / args.rate:.0f} %, target >= 90 % -> "
+          f"{'met' if mean >= 0.9 * args.rate else 'NOT met'}), least {least}/s ({100 * least / args.rate:.0f} %, "
+          f"target >= 50 % -> {'met' if least >= 0.5 * args.rate else 'NOT met'})")
+    print(f"a new paired client connected in {joined_s:.3f} s (target < 1 s -> {'met' if joined_s < 1 else 'NOT met'})")
+    print(f"the right token from an attacker's address: WebSocket {right[0]!r}, POST /pair {right[1]!r}")
+    print(f"connections held by the dashboard halfway: page {held['page']}, WebSocket {held['ws']} (cap 256 a port); "
+          f"threads of the dashboard's process: {threads}")
+    return 0
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--role", choices=["trial", "clients"], default="trial")
+    parser.add_argument("--role", choices=["trial", "clients", "attacker", "reader"], default="trial")
+    parser.add_argument("--attack", choices=["none", "cookie", "tokens", "slow"], default=None,
+                        help="the trial of an attack (none: the same without an attacker, to compare)")
+    parser.add_argument("--rate", type=float, default=2000.0, help="messages a second of the paired stream (--attack)")
+    parser.add_argument("--page-port", type=int, default=0)
+    parser.add_argument("--ca", default="")
+    parser.add_argument("--token", default="")
+    parser.add_argument("--topic", default="")
     parser.add_argument("--port", type=int, default=0)
     parser.add_argument("--channels", type=int, default=17)
     parser.add_argument("--clients", type=int, default=20)
@@ -214,6 +418,14 @@ def main() -> int:
     if args.role == "clients":
         run_clients(args.port, args.clients, args.channels)
         return 0
+    if args.role == "attacker":
+        run_attacker(args.attack, args.page_port, args.port, args.ca, args.seconds)
+        return 0
+    if args.role == "reader":
+        run_reader(args.port, args.ca, args.token, args.seconds, args.topic)
+        return 0
+    if args.attack is not None:
+        return run_attack_trial(args)
     if args.warmup >= args.seconds:
         parser.error("--warmup must be shorter than --seconds")
 

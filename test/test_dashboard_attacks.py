@@ -13,7 +13,9 @@ import base64
 import contextlib
 import http.client
 import json
+import logging
 import os
+import re
 import socket
 import ssl
 import subprocess
@@ -497,3 +499,17 @@ def test_deeply_nested_json_from_a_paired_client_gets_a_status_and_no_traceback(
         assert json.loads(ws.recv(timeout=10))["op"] == "status"
     out, err = capfd.readouterr()
     assert "Traceback" not in out + err and "RecursionError" not in out + err
+
+
+def test_a_header_line_too_long_gets_4xx_and_no_traceback(paired: Paired, capfd: pytest.CaptureFixture[str],
+                                                          caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.DEBUG)
+    for port in (paired.d.port, paired.d.foxglove_port):
+        answer = raw_tls(paired, port, b"GET /config.json HTTP/1.1\r\nHost: 127.0.0.1\r\nCookie: "
+                         + EVIL_COOKIE.encode() * 4 + b"\r\n\r\n")
+        assert re.match(rb"HTTP/1\.[01] 4(00|31) ", answer) or answer == b"", answer
+    time.sleep(0.3)
+    out, err = capfd.readouterr()
+    assert "Traceback" not in out + err
+    # Nothing logged with a traceback either (a service's journal would get it).
+    assert [r.getMessage() for r in caplog.records if r.exc_info and r.levelno >= logging.WARNING] == []

@@ -26,6 +26,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import logging
 import math
 import socket
 import ssl
@@ -38,6 +39,7 @@ from typing import Any, Final
 from urllib.parse import urlsplit
 
 from aiohttp import web
+from aiohttp.http_exceptions import HttpProcessingError
 
 from ..core.errors import OutputError
 from .access import Admitted, Gate, Refusal, host_name, peer_ip, url_host
@@ -110,6 +112,21 @@ def static_files() -> dict[str, tuple[bytes, str]]:
         raise OutputError(f"the dashboard's page is missing from {root}: is the package installed in full?")
     out["/"] = out["/index.html"]
     return out
+
+
+class _NotTheClientsFault(logging.Filter):
+    """aiohttp logs a request it cannot parse (a line too long, junk) with its traceback: that is
+    a client's doing, said by the 400 it gets, and no console line; an error of the dashboard's
+    own handlers is still logged."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        return not isinstance(exc, (HttpProcessingError, ConnectionError, asyncio.CancelledError))
+
+
+#: aiohttp's server log, without the clients' malformed requests.
+_HTTP_LOG = logging.getLogger(__name__ + ".http")
+_HTTP_LOG.addFilter(_NotTheClientsFault())
 
 
 def _log_stderr(line: str) -> None:
@@ -188,7 +205,7 @@ class StaticServer:
 
     async def _serve(self, sock: socket.socket, started: Future[None]) -> None:
         loop = asyncio.get_running_loop()
-        server = web.Server(self._handle, keepalive_timeout=IDLE_TIMEOUT_S, access_log=None,
+        server = web.Server(self._handle, keepalive_timeout=IDLE_TIMEOUT_S, access_log=None, logger=_HTTP_LOG,
                             max_line_size=MAX_LINE_BYTES, max_field_size=MAX_LINE_BYTES, max_headers=MAX_HEADERS,
                             lingering_time=1.0, handler_cancellation=True)
         self.guard = GuardedServer(loop, server, sock, ssl_context=self._ssl, max_connections=self.max_connections,

@@ -343,6 +343,9 @@ def test_a_paired_cookie_opens_the_dashboard_again_after_a_restart_until_a_rotat
         with connect(f"wss://127.0.0.1:{foxglove}/", ssl=context, subprotocols=["foxglove.websocket.v1"],  # type: ignore[list-item]
                      additional_headers={"Cookie": cookie}, open_timeout=20) as ws:
             assert json.loads(ws.recv(timeout=10))["op"] == "serverInfo"
+        proc.proc.send_signal(signal.SIGUSR1)  # the paired devices, listed on the console
+        proc.wait_for("'tablet 3', paired")
+        assert diagnostics["sessions"][0]["id"] in proc.output
         # A forged cookie (another signature) is not a session.
         forged = cookie[:-3] + ("AAA" if not cookie.endswith("AAA") else "BBB")
         assert request(page, "GET", "/config.json", headers={"Cookie": forged}).status == 401

@@ -10,7 +10,8 @@ answer only requests whose ``Host`` and ``Origin`` are the dashboard's own (``--
 local CA made once in ``--state-dir``) and pairing (a token made at start or kept in
 ``--token-file``; the console shows the pairing URL and its QR code). ``--require-pairing`` turns
 network mode on for a loopback address too. Network mode without them refuses to start unless
-``--insecure``. SIGHUP makes a new token (written to ``--token-file``) and revokes every session.
+``--insecure``. SIGHUP makes a new token (written to ``--token-file``) and revokes every session;
+SIGUSR1 lists the paired devices' sessions on the console.
 SIGINT and SIGTERM stop the servers and the subscriptions and exit 130 / 143 (the command line's
 own handling, ``npts_roll.cli.main``).
 """
@@ -253,8 +254,17 @@ def _serve(args: argparse.Namespace, dashboard: Dashboard, link: Link, token: An
             _say("SIGHUP: a new pairing token; every session is revoked")
             announce_token(new)
 
+        def list_sessions(signum: int, frame: Any) -> None:
+            assert link.pairing is not None
+            sessions = link.pairing.sessions()
+            _say(f"SIGUSR1: {len(sessions)} paired device(s)" + (":" if sessions else ""))
+            for session in sessions:
+                _say(f"  session {session['id']}: {session['device']!r}, paired {session['opened']}, "
+                     f"{int(session['expires_in_s']) // 60} min left")  # type: ignore[call-overload]
+
         if link.pairing is not None and hasattr(signal, "SIGHUP"):
             signal.signal(signal.SIGHUP, rotate)
+            signal.signal(signal.SIGUSR1, list_sessions)
         spin_tap(tapped_topics(args.namespace), dashboard.on_message, on_tick=dashboard.on_tick, on_ready=ready,
                  wanted=dashboard.wanted_topics, ros_args=args.ros_args)
     return 0

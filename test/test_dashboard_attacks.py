@@ -1,12 +1,14 @@
 """The paired link under attack: a paired client keeps its stream while an unpaired peer attacks.
 
 Network mode on loopback (TLS by a local CA made into ``tmp_path``, a pairing token). A paired
-WebSocket client (``websockets``) reads a stream the test logs at :data:`RATE_HZ`; an attacker
-with raw sockets tries what the vehicle network allows a stranger: handshakes with kilobytes of
-escaped ``Cookie`` (quadratic in Python 3.11's ``http.cookies``, CVE-2024-7592), wrong tokens
-from many addresses of 127.0.0.0/8. Every loop is bounded in count and time.
+WebSocket client (``websockets``, and the npm ``@foxglove/ws-protocol`` client) reads a stream the
+test logs at :data:`RATE_HZ`; an attacker with raw sockets (in a process of its own for the flood
+of slow connections) tries what the vehicle network allows a stranger: handshakes with kilobytes
+of escaped ``Cookie`` (quadratic in Python 3.11's ``http.cookies``, CVE-2024-7592), wrong tokens
+from many addresses of 127.0.0.0/8, thousands of slow connections, escape sequences for the
+console. Then revocation: a rotation, a per-device revoke and a session's end cut live
+connections. Every loop is bounded in count and time.
 """
-
 from __future__ import annotations
 
 import base64
@@ -27,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from dashboard_messages import run_node_client
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
@@ -51,6 +54,7 @@ class Paired:
     token: str
     client_ssl: ssl.SSLContext
     lines: list[str]
+    ca: Path | None = None
 
 
 @pytest.fixture
@@ -64,7 +68,7 @@ def paired(tmp_path: Path) -> Iterator[Paired]:
     d = Dashboard(namespace=NS, host="127.0.0.1", port=0, foxglove_port=0, link=link, log=lines.append)
     d.start()
     try:
-        yield Paired(d, token, ssl.create_default_context(cafile=material.ca_cert_path), lines)
+        yield Paired(d, token, ssl.create_default_context(cafile=material.ca_cert_path), lines, material.ca_cert_path)
     finally:
         d.stop()
 
@@ -199,11 +203,11 @@ def check_kept(stream: Stream, floor: float = 0.5, total: float = 0.9) -> None:
 
 def test_handshakes_with_kilobytes_of_escaped_cookie_leave_the_paired_stream_and_a_new_client_on_time(
         paired: Paired) -> None:
-    seconds = 6.0
+    seconds = 9.0
     with paired_stream(paired, seconds) as stream:
-        ws_attack = attack(0.05, seconds - 1, lambda i: raw_tls(
+        ws_attack = attack(0.05, seconds - 2, lambda i: raw_tls(
             paired, paired.d.foxglove_port, ws_request("", f"Cookie: {EVIL_COOKIE}\r\n")))
-        page_attack = attack(0.1, seconds - 1, lambda i: raw_tls(
+        page_attack = attack(0.1, seconds - 2, lambda i: raw_tls(
             paired, paired.d.port, f"GET /config.json HTTP/1.1\r\nHost: 127.0.0.1\r\nCookie: {EVIL_COOKIE}"
             f"{'; b=' + chr(34) + chr(92) * 2 * 6000 + chr(34)}\r\n\r\n".encode()))
         time.sleep(2.0)
@@ -211,6 +215,10 @@ def test_handshakes_with_kilobytes_of_escaped_cookie_leave_the_paired_stream_and
         with wss(paired, f"?token={paired.token}", timeout_s=5.0) as newcomer:
             assert json.loads(newcomer.recv(timeout=5.0))["op"] == "serverInfo"
         joined_s = time.monotonic() - t0
+        # The real npm @foxglove/ws-protocol client, paired by its token, gets the stream meanwhile.
+        got = run_node_client(f"wss://localhost:{paired.d.foxglove_port}/?token={paired.token}", STATE_TOPIC, 20,
+                              ca=paired.ca, timeout_s=10)
+        assert got["opened"] and got["messages"] >= 20, got
         ws_attack.join(timeout=15)
         page_attack.join(timeout=15)
     check_kept(stream)

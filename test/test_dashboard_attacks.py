@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import base64
 import contextlib
+import hashlib
 import http.client
 import json
 import logging
@@ -521,3 +522,49 @@ def test_a_header_line_too_long_gets_4xx_and_no_traceback(paired: Paired, capfd:
     assert "Traceback" not in out + err
     # Nothing logged with a traceback either (a service's journal would get it).
     assert [r.getMessage() for r in caplog.records if r.exc_info and r.levelno >= logging.WARNING] == []
+
+
+def test_chromium_pairs_through_the_pairing_url_after_a_flood_of_wrong_tokens_from_its_own_address(
+        paired: Paired) -> None:
+    from cryptography import x509
+    from cryptography.hazmat.primitives import serialization
+    from dashboard_messages import chromium_page
+
+    assert paired.ca is not None
+    server_cert = x509.load_pem_x509_certificate((paired.ca.parent / "server.pem").read_bytes())
+    spki = base64.b64encode(hashlib.sha256(server_cert.public_key().public_bytes(
+        serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo)).digest()).decode()
+    # 100 wrong tokens from the browser's own address and 200 from rotating ones, on both ports.
+    for i in range(300):
+        source = "127.0.0.1" if i < 100 else f"127.0.{5 + i // 250}.{1 + i % 250}"
+        port = paired.d.foxglove_port if i % 2 else paired.d.port
+        request = (ws_request(f"?token=wrong{i:05d}" + "x" * 30) if port == paired.d.foxglove_port else
+                   b"POST /pair HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 40\r\n\r\n" + b"w" * 40)
+        raw_tls(paired, port, request, source=source)
+    assert paired.d.link.pairing is not None and paired.d.link.pairing.rate_limited_count > 0  # held off, as meant
+    stop = threading.Event()
+
+    def ticks() -> None:  # the status channel, as the dashboard's own clock sends it
+        while not stop.is_set():
+            paired.d.state._next_status_ns = 0
+            paired.d.on_tick(time.time_ns())
+            time.sleep(0.1)
+
+    ticker = threading.Thread(target=ticks, daemon=True)
+    ticker.start()
+    problems: list[str] = []
+    try:
+        with chromium_page(problems, args=(f"--ignore-certificate-errors-spki-list={spki}",)) as page:
+            page.goto(pairing.pairing_url(f"https://127.0.0.1:{paired.d.port}/", paired.token))
+            status = f"{NS}/dashboard/status"
+            page.wait_for_function(f"() => window.__dashboard && (window.__dashboard.messages['{status}'] || 0) >= 3",
+                                   timeout=30_000)
+            state = page.evaluate("() => window.__dashboard")
+            assert state["config"]["credential"] == "session"
+            assert "token" not in page.url
+    finally:
+        stop.set()
+        ticker.join(timeout=10)
+    assert problems == []
+    assert [c["credential"] for c in paired.d.diagnostics()["clients"]] == []  # the browser closed
+    assert len(paired.d.diagnostics()["sessions"]) == 1

@@ -13,8 +13,11 @@ script, Lichtblick) presents the token itself on each connection (:meth:`Pairing
   stranger can lock the team out (a token of 128 bits and more cannot be guessed at any rate).
   Each wrong token is logged with the peer's address (``logging``, logger
   ``npts_roll.dashboard.pairing``, or a callback). The memory of peers is bounded.
-* Sessions are random cookie values, kept as digests, bounded in number, ending ``session_ttl_s``
-  after they were opened. :meth:`Pairing.rotate` revokes every session and the old token.
+* Sessions are one per paired device (named, with a public id), bounded in number, ending
+  ``session_ttl_s`` after they were opened; a cookie is the session's id signed with a key
+  (itsdangerous), which a :class:`SessionStore` keeps in the state directory with the sessions, so
+  they survive a restart. :meth:`Pairing.revoke` ends one, :meth:`Pairing.rotate` every one and
+  the old token; the revocation listeners (the servers) then close the connections admitted on them.
 
 The clock is an argument (``time.monotonic`` by default): session ends and rate windows do not move
 when the wall clock is set.

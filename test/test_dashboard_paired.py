@@ -132,7 +132,7 @@ def test_without_the_token_with_a_wrong_one_or_without_tls_nothing_is_sent(paire
     assert paired.d.diagnostics()["clients"] == []
 
 
-def test_a_hundred_wrong_tokens_are_rate_limited_and_then_even_the_right_one_waits(paired: Paired) -> None:
+def test_a_hundred_wrong_tokens_are_held_off_and_the_right_one_still_opens(paired: Paired) -> None:
     statuses = []
     for i in range(100):
         with pytest.raises(InvalidStatus) as refused:
@@ -140,10 +140,10 @@ def test_a_hundred_wrong_tokens_are_rate_limited_and_then_even_the_right_one_wai
         statuses.append(refused.value.response.status_code)
     assert statuses[:10] == [401] * 10  # Pairing's default: 10 wrong tokens a minute per peer
     assert set(statuses[10:]) == {429}
-    with pytest.raises(InvalidStatus) as held:
-        wss(paired, f"?token={paired.token}")
-    assert held.value.response.status_code == 429
-    assert paired.d.link.pairing is not None and paired.d.link.pairing.rate_limited_count >= 91
+    # The right token from the same address opens: no stranger sharing it locks a tablet out.
+    with wss(paired, f"?token={paired.token}") as ws:
+        assert first_data(paired, ws) == b"\x00\x01\x00\x00paired"
+    assert paired.d.link.pairing is not None and paired.d.link.pairing.rate_limited_count == 90
 
 
 def test_the_page_trades_the_token_for_a_strict_session_cookie_that_opens_config_and_the_websocket(
@@ -173,12 +173,17 @@ def test_the_page_trades_the_token_for_a_strict_session_cookie_that_opens_config
         wss(paired, additional_headers={"Cookie": session})
 
 
-def test_the_ca_is_offered_for_a_tablet_with_its_fingerprint(paired: Paired) -> None:
+def test_the_ca_is_offered_for_a_tablet_which_checks_the_installed_certificate_against_the_console(
+        paired: Paired) -> None:
     pem = https(paired, "GET", "/ca.pem").read()
     assert pem == paired.ca.read_bytes() and b"PRIVATE" not in pem
     page = https(paired, "GET", "/ca.html").read().decode()
     fingerprint = paired.d.link.ca_fingerprint_sha256
-    assert fingerprint and fingerprint in page and 'href="ca.pem"' in page
+    assert fingerprint and 'href="ca.pem"' in page
+    # Not the fingerprint itself: a page that came over the connection being checked proves
+    # nothing; the user compares the installed certificate with the dashboard's console.
+    assert fingerprint not in page and fingerprint.replace(":", "") not in page
+    assert "installed" in page and "console" in page
 
 
 def test_the_npm_foxglove_client_gets_data_with_the_token_and_the_ca_and_nothing_without(paired: Paired) -> None:
@@ -217,22 +222,22 @@ def test_the_npm_foxglove_client_gets_data_with_the_token_and_the_ca_and_nothing
 # --- the command ---------------------------------------------------------------------------------
 
 
-def test_the_command_in_network_mode_prints_the_pairing_url_qr_and_fingerprint_and_serves_paired_clients(
+def test_the_command_in_network_mode_logs_no_token_only_its_fingerprint_and_serves_paired_clients(
         tmp_path: Path) -> None:
     token_file = tmp_path / "token"
     cmd = [sys.executable, "-m", "npts_roll.cli.main", "dashboard", "--namespace", f"/pair_{os.getpid()}",
            "--port", "0", "--foxglove-port", "0", "--require-pairing", "--state-dir", str(tmp_path / "state"),
            "--token-file", str(token_file), "--nice", "0"]
-    proc = NodeProcess(cmd)
+    proc = NodeProcess(cmd)  # its output is a pipe, as a service's journal
     try:
         proc.wait_for("a client without a browser presents the token")
         token = token_file.read_text().strip()
         assert token_file.stat().st_mode & 0o077 == 0
-        url = re.search(r"https://127\.0\.0\.1:(\d+)/#token=(\S+)", proc.output)
-        assert url is not None and url[2] == token, proc.output
+        assert token not in proc.output and "#token=" not in proc.output, proc.output
+        assert f"pairing token {pairing.token_fingerprint(token)} (its fingerprint)" in proc.output
+        assert "\u2580" not in proc.output and "\u2584" not in proc.output  # no QR code of it either
         ready = re.search(r"Foxglove wss://127\.0\.0\.1:(\d+)", proc.output)
         assert ready is not None
-        assert "\u2580" in proc.output or "\u2584" in proc.output  # the QR code's half blocks
         material = tls.local_tls(tmp_path / "state", HOSTS)  # reused, not made anew
         assert f"fingerprint {material.ca_fingerprint_sha256}" in proc.output
         assert material.ca_cert_path is not None
@@ -242,26 +247,30 @@ def test_the_command_in_network_mode_prints_the_pairing_url_qr_and_fingerprint_a
         nothing = run_node_client(f"wss://127.0.0.1:{ready[1]}/", f"/pair_{os.getpid()}/dashboard/status", 1,
                                   ca=material.ca_cert_path, timeout_s=5)
         assert nothing["messages"] == 0 and nothing["httpStatus"] == 401
-        # SIGHUP: a new token, written to the token file and printed; the old one is refused.
+        # SIGHUP: a new token, written to the token file; named by its fingerprint; the old one is refused.
         proc.proc.send_signal(signal.SIGHUP)
         proc.wait_for("SIGHUP: a new pairing token")
         deadline = time.monotonic() + 20
         while token_file.read_text().strip() == token and time.monotonic() < deadline:
             time.sleep(0.1)
         new = token_file.read_text().strip()
-        assert new != token and f"#token={new}" in proc.output
+        proc.wait_for(pairing.token_fingerprint(new))
+        assert new != token and new not in proc.output
         old = run_node_client(f"wss://127.0.0.1:{ready[1]}/?token={token}", f"/pair_{os.getpid()}/dashboard/status", 1,
                               ca=material.ca_cert_path, timeout_s=5)
         assert old["messages"] == 0 and old["httpStatus"] == 401
     finally:
         assert proc.stop(signal.SIGTERM) == 143, proc.output
     assert "Traceback" not in proc.output
-    # --rotate-token at start: another token in the file.
+    # --rotate-token at start: another token in the file; --show-token prints its URL and QR code.
     before = token_file.read_text()
-    again = NodeProcess([*cmd, "--rotate-token"])
+    again = NodeProcess([*cmd, "--rotate-token", "--show-token"])
     try:
         again.wait_for("a client without a browser presents the token")
         assert token_file.read_text() != before and token_file.stat().st_mode & 0o077 == 0
+        url = re.search(r"https://127\.0\.0\.1:(\d+)/#token=(\S+)", again.output)
+        assert url is not None and url[2] == token_file.read_text().strip(), again.output
+        assert "\u2580" in again.output or "\u2584" in again.output  # the QR code's half blocks
     finally:
         assert again.stop(signal.SIGTERM) == 143, again.output
 
@@ -290,3 +299,62 @@ def test_a_sites_own_certificate_serves_tls_and_its_names_pass_the_host_check(tm
         assert status("other.example") == 403
     finally:
         assert proc.stop(signal.SIGTERM) == 143, proc.output
+
+
+def test_a_paired_cookie_opens_the_dashboard_again_after_a_restart_until_a_rotation(tmp_path: Path) -> None:
+    token_file, state = tmp_path / "token", tmp_path / "state"
+    cmd = [sys.executable, "-m", "npts_roll.cli.main", "dashboard", "--namespace", f"/restart_{os.getpid()}",
+           "--port", "0", "--foxglove-port", "0", "--require-pairing", "--state-dir", str(state),
+           "--token-file", str(token_file), "--nice", "0"]
+
+    def started() -> tuple[NodeProcess, int, int]:
+        proc = NodeProcess(cmd)
+        proc.wait_for("a client without a browser presents the token")
+        ports = re.search(r"page https://127\.0\.0\.1:(\d+)/ ; Foxglove wss://127\.0\.0\.1:(\d+)", proc.output)
+        assert ports is not None, proc.output
+        return proc, int(ports[1]), int(ports[2])
+
+    def request(port: int, method: str, path: str, body: bytes | None = None,
+                headers: dict[str, str] | None = None) -> http.client.HTTPResponse:
+        conn = http.client.HTTPSConnection("127.0.0.1", port, timeout=10, context=context)
+        conn.request(method, path, body=body, headers=headers or {})
+        return conn.getresponse()
+
+    proc, page, _ = started()
+    context = ssl.create_default_context(cafile=state / "ca.pem")  # the CA the dashboard made
+    try:
+        answer = request(page, "POST", "/pair", token_file.read_text().strip().encode(),
+                         {"X-Npts-Roll-Device": "tablet 3"})
+        assert answer.status == 204
+        cookie = answer.getheader("Set-Cookie", "").split(";")[0]
+        assert request(page, "GET", "/config.json", headers={"Cookie": cookie}).status == 200
+    finally:
+        assert proc.stop(signal.SIGTERM) == 143, proc.output
+    saved = (state / "sessions.json").read_text()
+    assert "tablet 3" in saved and cookie.split("=", 1)[1] not in saved  # the store holds no credential
+    assert (state / "session-key").stat().st_mode & 0o077 == 0
+    proc, page, foxglove = started()
+    try:
+        # The restarted dashboard knows the device: its cookie opens the page's data and the WebSocket.
+        config = request(page, "GET", "/config.json", headers={"Cookie": cookie})
+        assert config.status == 200 and json.loads(config.read())["credential"] == "session"
+        diagnostics = json.loads(request(page, "GET", "/diagnostics", headers={"Cookie": cookie}).read())
+        assert [s["device"] for s in diagnostics["sessions"]] == ["tablet 3"]
+        with connect(f"wss://127.0.0.1:{foxglove}/", ssl=context, subprotocols=["foxglove.websocket.v1"],  # type: ignore[list-item]
+                     additional_headers={"Cookie": cookie}, open_timeout=20) as ws:
+            assert json.loads(ws.recv(timeout=10))["op"] == "serverInfo"
+        proc.proc.send_signal(signal.SIGUSR1)  # the paired devices, listed on the console
+        proc.wait_for("'tablet 3', paired")
+        assert diagnostics["sessions"][0]["id"] in proc.output
+        # A forged cookie (another signature) is not a session.
+        forged = cookie[:-3] + ("AAA" if not cookie.endswith("AAA") else "BBB")
+        assert request(page, "GET", "/config.json", headers={"Cookie": forged}).status == 401
+        proc.proc.send_signal(signal.SIGHUP)
+        proc.wait_for("SIGHUP: a new pairing token")
+        deadline = time.monotonic() + 20
+        while request(page, "GET", "/config.json", headers={"Cookie": cookie}).status != 401:
+            assert time.monotonic() < deadline, "the rotation did not revoke the session"
+            time.sleep(0.2)
+    finally:
+        assert proc.stop(signal.SIGTERM) == 143, proc.output
+    assert "tablet 3" not in (state / "sessions.json").read_text()

@@ -53,6 +53,7 @@ import numpy as np
 
 from ..analysis.iso2631 import FULL_BAND_FS_HZ, ISO_BAND_HZ, MIN_FS_HZ, band_limit_hz
 from ..analysis.monitoring import EXPOSURES, Exposure
+from ..analysis.motion import MotionMeter
 from ..analysis.spectra import Spectrum, adapt_welch
 from ..analysis.time_history import ShockSettings
 from ..analysis.trip import TripExposure, trip_exposure_limits
@@ -405,7 +406,10 @@ def _offline_spilled(
                 estimator.attach_measured(site, ((rec["t"], rec["acc"], rec["gyro"])
                                                  for rec in spill.chunks(chunk_samples)))
 
+        motion = MotionMeter()  # the NPTS's travel, the cost side of a design study
+
         def writer(pred: Predictions) -> int:
+            motion.push(pred.state)
             if estimator is not None:
                 estimator.push_predictions(pred)  # its messages are counted in estimator.written
             if sink is None:
@@ -569,6 +573,7 @@ def _offline_spilled(
     if estimation is not None:
         summary["estimation"] = estimation.summary()
     summary["transmission"] = transmission.summary
+    summary["npts_motion"] = motion.summary()
     null_unmeasured(summary, channels)
     # Nothing is lost: every message read was decoded or counted as not decodable, and every sample
     # handed to the pipeline (the decoded ones, or the resampled grid) was answered or rejected.

@@ -14,11 +14,15 @@
 4. ``batch``: ``npts-roll batch`` of 4 recordings of ``--batch-s`` (default 600 s) at 1 kHz
    (three IMUs), ``--workers 2`` against ``--workers 1``. Target: at least 1.6x.
 
+5. ``make-bag``: peak RSS of ``make-bag`` (three IMUs at 1 kHz, chunk compression) at each of
+   ``--make-bag-s`` (default 600, 2400, 28800 s: 8 h). Targets: 2400 s at most 1.2x 600 s, and
+   8 h under 1 GB. Each bag is deleted once measured.
+
 Every timed pair runs interleaved, ``--rounds`` times (best of each shown), so that a busy spell
 of the shared machine slows both sides alike. The load average before and after is printed:
 figures taken while it is above the core count are "measured under load".
 
-    python bench/bench_long.py [--hours 0.5,2,8] [--only memory,throughput,short,batch] [--quick]
+    python bench/bench_long.py [--hours 0.5,2,8] [--only memory,throughput,short,batch,make-bag] [--quick]
                                [--keep] [--against CHECKOUT]
 
 ``--quick`` is a smoke run of every part in a few minutes (0.05, 0.1 and 0.2 h; a 300 s
@@ -41,7 +45,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
 from bench_replay import BARE  # noqa: E402
 
-PARTS = ("memory", "throughput", "short", "batch")
+PARTS = ("memory", "throughput", "short", "batch", "make-bag")
 #: Bytes per Imu message in a chunk-compressed bag of make-bag, measured (for the disk estimate).
 BYTES_PER_MESSAGE_CHUNK_ZSTD = 150
 GB = 1024**3
@@ -200,12 +204,30 @@ def part_batch(work: Path, seconds: float, rounds: int) -> None:
     print(f"  2 workers over 1: {one / two:.2f}x (goal >= 1.6)")
 
 
+def part_make_bag(work: Path, lengths_s: list[float]) -> None:
+    print(f"make-bag: peak RSS, 3 IMUs at 1 kHz, at {', '.join(f'{x:g}' for x in lengths_s)} s")
+    peaks = []
+    for length in lengths_s:
+        bag = work / f"makebag_{length:g}s"
+        shutil.rmtree(bag, ignore_errors=True)
+        wall, peak = make(bag, length, measured=True)
+        shutil.rmtree(bag, ignore_errors=True)
+        peaks.append(peak)
+        print(f"  {length:7g} s: {wall:7.0f} s, peak {peak / 1024:6.0f} MB", flush=True)
+    base = peaks[0]
+    for length, peak in zip(lengths_s[1:], peaks[1:], strict=True):
+        print(f"  {length:g} s over {lengths_s[0]:g} s: {peak / base:.2f}x (goal <= 1.2); "
+              f"{peak / 1024 / 1024:.2f} GB (goal < 1)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--hours", default=None, help="record lengths of the memory part, comma-separated (0.5,2,8)")
     parser.add_argument("--only", default=",".join(PARTS), help=f"parts to run, comma-separated ({','.join(PARTS)})")
     parser.add_argument("--throughput-s", type=float, default=None, help="floor-IMU bag of the throughput part (3600)")
     parser.add_argument("--batch-s", type=float, default=None, help="length of each campaign recording (600)")
+    parser.add_argument("--make-bag-s", default=None, help="lengths of the make-bag part [s], comma-separated "
+                        "(600,2400,28800)")
     parser.add_argument("--rounds", type=int, default=None, help="interleaved rounds of timed pairs (3; quick 1)")
     parser.add_argument("--quick", action="store_true", help="short everything: a smoke run, not the targets")
     parser.add_argument("--dir", type=Path, default=ROOT / "out" / "bench_long", help="work directory (out/bench_long)")
@@ -237,6 +259,9 @@ def main() -> None:
         part_short(args.dir, rounds)
     if "batch" in parts:
         part_batch(args.dir, batch_s, rounds)
+    if "make-bag" in parts:
+        part_make_bag(args.dir, [float(x) for x in (args.make_bag_s or ("60,240" if args.quick else
+                                                                         "600,2400,28800")).split(",")])
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 

@@ -39,11 +39,14 @@ from .road import RoadInput, RoadSpec, road_input
 from .vehicle import FLOOR_OUTPUTS, MountPoint, VehicleParams, floor_state_space
 
 #: Longest record made as one periodic road, as :func:`~npts_roll.sim.road.road_input` makes it.
-SINGLE_TILE_MAX_S = 3600.0
-#: Nominal length of a tile of a longer record [s]: short enough that two tiles and the making of
-#: a third stay a few hundred MB at 2 kHz, long beside the longest ISO 8608 wavelength (91 m,
-#: 4.7 s at 70 km/h).
-TILE_S = 600.0
+#: The one inverse FFT holds the whole record: at 600 s and 2 kHz make-bag peaks at about 0.31 GB,
+#: and a longer one-tile record would grow with its length (0.61 GB at 2400 s).
+SINGLE_TILE_MAX_S = 600.0
+#: Nominal length of a tile of a longer record [s]: two tiles and the making of a third stay
+#: under a 600 s single tile's memory at 2 kHz (make-bag 0.35 GB peak at 2400 s and at 4800 s,
+#: ``bench/bench_long.py --only make-bag``), long beside the longest ISO 8608 wavelength (91 m,
+#: 4.7 s at 70 km/h) and above two fades.
+TILE_S = 300.0
 #: Length of the cross-fade between two tiles [s].
 FADE_S = 60.0
 #: Normals drawn at a time when the generator is moved past draws it does not keep.

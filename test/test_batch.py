@@ -172,11 +172,12 @@ def test_campaign_on_a_local_cluster_error_row_single_replay_equality_and_resume
     timing = ("wall_s", "real_time_factor")
     assert {k: v for k, v in batch_summary.items() if k not in timing} == {k: v for k, v in summary.items() if k not in timing}
 
-    # Resume: the same command again runs only what has no complete output (the corrupt bag).
+    # Resume: the same command again runs nothing; the corrupt bag's failure is kept, as its file is the same.
     stamps = {n: (out / n / "summary.json").stat().st_mtime_ns for n in ("arterial", "logger", "small1", "small2")}
     again = cli(*args)
     assert again.returncode == 1, again.stderr
-    assert json.loads(again.stdout)["reused"] == 4
+    assert json.loads(again.stdout)["reused"] == 5
+    assert "1 recordings failed before on the same input" in again.stderr
     assert {n: (out / n / "summary.json").stat().st_mtime_ns for n in stamps} == stamps
     def untimed(table: list[dict[str, str]]) -> list[dict[str, str]]:
         return [{k: v for k, v in r.items() if k != "wall_s"} for r in table]
@@ -188,7 +189,7 @@ def test_campaign_on_a_local_cluster_error_row_single_replay_equality_and_resume
     small_bag(recordings / "small2", 3)
     changed = cli(*args)
     assert changed.returncode == 1, changed.stderr
-    assert json.loads(changed.stdout)["reused"] == 3
+    assert json.loads(changed.stdout)["reused"] == 4
     new = {r["name"]: r for r in read_rows(out / "campaign.csv")}
     new_summary = json.loads((out / "small2" / "summary.json").read_text())
     assert float(new["small2"]["patient_vertical_a_w_rms_m_s2"]) == new_summary["iso2631"]["patient_vertical"]["a_w_rms_m_s2"]

@@ -38,7 +38,9 @@ class _Running:
         d = x - self.ref
         self.n += int(x.size)
         self.s1 += float(np.sum(d))
-        self.s2 += float(np.dot(d, d))
+        # np.sum, not np.dot: BLAS's dot splits its sum by thread count, and a Dask worker runs
+        # BLAS on one thread, so a campaign's row would differ from the single replay in the last bit.
+        self.s2 += float(np.sum(d * d))
         self.lo = min(self.lo, float(np.min(x)))
         self.hi = max(self.hi, float(np.max(x)))
 

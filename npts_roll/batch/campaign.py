@@ -18,6 +18,7 @@ in its environment gives the same).
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 import signal
@@ -30,7 +31,7 @@ from types import FrameType
 from typing import Any, TextIO
 
 from ..core.errors import InputDataError
-from .task import ERROR, Job, Recording, one_line, reusable_row, run_recording
+from .task import ERROR, INPUT_FAILURE, Job, Recording, one_line, reusable_row, run_recording, write_json_atomic
 
 #: Retries of a recording whose worker died, before it is reported (distributed's allowed-failures).
 ALLOWED_FAILURES = 1
@@ -167,30 +168,80 @@ def _warn_threads(client: Any) -> None:
 
 def run_campaign(recordings: Sequence[Recording], job: Job, out_dir: Path,
                  client: Callable[[], contextlib.AbstractContextManager[Any]],
-                 *, resume: bool = True) -> tuple[list[dict[str, Any]], int]:
+                 *, resume: bool = True, retry_failed: bool = False,
+                 in_process: bool = False) -> tuple[list[dict[str, Any]], int]:
     """Every recording's row, in the recordings' order, and how many came from an earlier run.
 
     ``client`` opens the Dask client (:func:`dask_client`), only when there is something to run:
     with ``resume``, a recording whose directory holds a complete run of the same inputs
-    (:func:`~.task.reusable_row`) is not run again.
+    (:func:`~.task.reusable_row`) is not run again, nor (unless ``retry_failed``) one whose run
+    of the same inputs failed on its input (:data:`FAILURES`). With ``in_process``, a single
+    recording to run is run here, without starting a cluster for it.
     """
     rows: list[dict[str, Any] | None] = [None] * len(recordings)
+    failures = read_failures(out_dir)
     todo: list[int] = []
     for i, rec in enumerate(recordings):
         stored = reusable_row(rec, out_dir) if resume else None
+        if stored is None and resume and not retry_failed:
+            stored = kept_failure(rec, failures.get(rec.name))
         if stored is not None:
             rows[i] = stored
         else:
             todo.append(i)
     reused = len(recordings) - len(todo)
+    kept = sum(1 for r in rows if r is not None and r.get("status") == ERROR)
+    if kept:
+        print(f"npts-roll batch: note: {kept} recordings failed before on the same input and are not run again "
+              "(their rows keep the error; --retry-failed runs them)", file=sys.stderr, flush=True)
     progress = Progress(len(recordings), reused)
-    if todo:
+
+    def record(i: int, row: dict[str, Any]) -> None:
+        rec = recordings[i]
+        if row.pop(INPUT_FAILURE, False):
+            failures[rec.name] = {"fingerprint": rec.fingerprint, "row": row}
+            write_failures(out_dir, failures)  # at once: a campaign killed later keeps it
+        elif failures.pop(rec.name, None) is not None:
+            write_failures(out_dir, failures)
+        rows[i] = row
+        progress.update(row)
+
+    if len(todo) == 1 and in_process:
+        # One recording: a cluster would cost seconds more than the recording (docs/campaigns.md).
+        record(todo[0], run_recording(recordings[todo[0]], job, str(out_dir)))
+    elif todo:
         with client() as c:
             for i, row in _run(c, [recordings[i] for i in todo], todo, job, out_dir):
-                rows[i] = row
-                progress.update(row)
+                record(i, row)
     progress.finish()
     return [r for r in rows if r is not None], reused
+
+
+#: The campaign directory's file of recordings that failed on their input: name -> fingerprint and row.
+FAILURES = "failures.json"
+
+
+def read_failures(out_dir: Path) -> dict[str, dict[str, Any]]:
+    try:
+        doc = json.loads((out_dir / FAILURES).read_text())
+    except (OSError, ValueError):
+        return {}
+    return {k: v for k, v in doc.items() if isinstance(v, dict)} if isinstance(doc, dict) else {}
+
+
+def write_failures(out_dir: Path, failures: dict[str, dict[str, Any]]) -> None:
+    if failures:
+        write_json_atomic(out_dir / FAILURES, failures)
+    else:
+        with contextlib.suppress(FileNotFoundError):
+            (out_dir / FAILURES).unlink()
+
+
+def kept_failure(rec: Recording, stored: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The earlier failure of the same inputs, kept (its row with today's labels), else None."""
+    if not stored or stored.get("fingerprint") != rec.fingerprint or not isinstance(stored.get("row"), dict):
+        return None
+    return {**stored["row"], "path": rec.path, "labels": dict(rec.labels)}
 
 
 def _run(client: Any, recordings: Sequence[Recording], index: Sequence[int], job: Job,

@@ -168,6 +168,10 @@ def _known_parameter(column: str, where: str) -> str | None:
     return None
 
 
+#: A sweep's parameter names are a manifest column's.
+known_parameter = _known_parameter
+
+
 def read_manifest(path: Path) -> list[Entry]:
     """The rows of a manifest, with their labels, parameter overrides and files resolved."""
     try:

@@ -15,10 +15,12 @@ from typing import Any
 
 from ..analysis.monitoring import SPECTRA
 from ..core.errors import InputDataError, OutputError
-from .task import EXPOSURE_LIMIT_KEYS, PSD_KEYS, transmission_columns, unit_name
+from .task import EXPOSURE_LIMIT_KEYS, MOTION_KEYS, PSD_KEYS, transmission_columns, unit_name
 
 #: Columns before the labels, and after them the run's status.
 HEAD = ("name", "path")
+#: A design study's columns after HEAD: the recording's own name and the design's (batch/sweep.py).
+DESIGN = ("recording", "design")
 STATUS = ("status", "error")
 RESULTS = (
     "topic", "duration_s", "rate_hz", "messages_read", "answered", "rejected", "decode_rejected", "resets",
@@ -29,6 +31,7 @@ RESULTS = (
     "patient_vertical_hgcz_lower_m_s2", "patient_vertical_hgcz_upper_m_s2",
     "patient_lateral_a_w_rms_m_s2", "patient_lateral_health_zone",
     *(f"patient_{k}" for k in EXPOSURE_LIMIT_KEYS),
+    *MOTION_KEYS,
     *transmission_columns(None),
     "caveat_kinds", "caveats",
 )
@@ -50,11 +53,13 @@ def fit_columns(free: Iterable[str]) -> list[str]:
 
 
 def columns(labels: Sequence[str], *, fit_free: Sequence[str] | None = None,
-            settings: Sequence[str] = (), estimates: Sequence[str] = ()) -> list[str]:
-    """Every column of the table, labels after the path, then the settings that differ between rows;
-    ``estimates`` (``estimate.*``, the online estimator's final parameters) when any row has them."""
+            settings: Sequence[str] = (), estimates: Sequence[str] = (), design: bool = False) -> list[str]:
+    """Every column of the table, labels after the path, then the settings that differ between rows
+    (a design study's swept parameters first); ``estimates`` (``estimate.*``, the online estimator's
+    final parameters) when any row has them; ``design``: the recording and design columns."""
     fit = fit_columns(fit_free) if fit_free is not None else []
-    return [*HEAD, *labels, *settings, *STATUS, *RESULTS, *psd_columns(), *fit, *estimates, "warnings", "wall_s"]
+    return [*HEAD, *(DESIGN if design else ()), *labels, *settings, *STATUS, *RESULTS, *psd_columns(), *fit,
+            *estimates, "warnings", "wall_s"]
 
 
 def varying_settings(values: Sequence[Mapping[str, Any]]) -> list[str]:
@@ -69,7 +74,7 @@ def varying_settings(values: Sequence[Mapping[str, Any]]) -> list[str]:
 
 
 def own_columns(*, fit_free: Sequence[str] | None = None) -> set[str]:
-    return set(columns([], fit_free=fit_free))
+    return set(columns([], fit_free=fit_free, design=True))
 
 
 def label_names(rows: Iterable[Mapping[str, Any]]) -> list[str]:
@@ -102,7 +107,8 @@ def write_campaign_csv(path: Path, rows: Sequence[Mapping[str, Any]], *, fit_fre
     labels = label_names(rows)
     settings = list(dict.fromkeys(k for row in rows for k in row.get("settings", {})))
     estimates = list(dict.fromkeys(k for row in rows for k in row if k.startswith("estimate.")))
-    names = columns(labels, fit_free=fit_free, settings=settings, estimates=estimates)
+    names = columns(labels, fit_free=fit_free, settings=settings, estimates=estimates,
+                    design=any("design" in row for row in rows))
     # Columns only rows kept from an earlier table have (a fit of another run): kept, at the end.
     names += list(dict.fromkeys(k for row in rows for k in row if k not in names and k not in ("labels", "settings")))
     tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")

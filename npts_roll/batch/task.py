@@ -34,9 +34,10 @@ import numpy as np
 from .. import __version__
 from ..analysis.identify import DEFAULT_FREE, FitConfig
 from ..analysis.monitoring import SPECTRA
+from ..analysis.motion import CHANNELS
 from ..analysis.time_history import ShockSettings
 from ..analysis.transmission import PAIRS
-from ..core.errors import NptsRollError
+from ..core.errors import BagError, FitError, InputDataError, NptsRollError, ParameterError
 from ..io.csvio import CsvOptions
 from ..jobs.caveats import caveats
 from ..jobs.fit import fit_bag
@@ -55,6 +56,8 @@ PSD_KEYS = ("npts_vertical", "npts_roll", "patient_vertical", "floor_vertical")
 #: psd.csv's units -> a column-name suffix.
 _UNIT_NAMES = {"(m/s^2)^2/Hz": "m2_s4_per_hz", "(rad/s^2)^2/Hz": "rad2_s4_per_hz"}
 OK, ERROR = "ok", "error"
+#: A failed row's key (not a column) saying the failure is its input's: kept on a rerun of the same input.
+INPUT_FAILURE = "_input_failure"
 
 
 @dataclass(frozen=True)
@@ -90,6 +93,10 @@ class Recording:
     topic: str | None = None
     fingerprint: str = ""
     """Input (path, size, mtime of every file), settings, options and version: see :func:`fingerprint`."""
+    recording: str = ""
+    """In a design study, the recording's own name (``name`` is the pair's directory); else ``name``."""
+    design: str = ""
+    """In a design study, the design's name (:class:`~npts_roll.batch.sweep.Design`); else empty."""
 
 
 def input_stat(path: str | Path) -> list[tuple[str, int, int]]:
@@ -145,6 +152,10 @@ def run_recording(rec: Recording, job: Job, out_dir: str) -> dict[str, Any]:
         write_json_atomic(target / BATCH_JSON, {"fingerprint": rec.fingerprint, "row": row})
     except NptsRollError as exc:
         row.update(status=ERROR, error=one_line(str(exc)), wall_s=time.perf_counter() - t0)
+        # The input's own fault (a corrupt bag, a parameter refused): the same input fails the same
+        # way, so a rerun keeps the failure (campaign.run_campaign). An output that could not be
+        # written may work next time: tried again.
+        row[INPUT_FAILURE] = isinstance(exc, (InputDataError, BagError, ParameterError, FitError))
     except Exception as exc:  # a bug should not cost the other recordings of the campaign their rows
         row.update(status=ERROR, error=one_line(f"unexpected {type(exc).__name__}: {exc} (a bug in npts_roll; "
                                                 "please report it)"), wall_s=time.perf_counter() - t0)
@@ -224,6 +235,10 @@ EXPOSURE_LIMIT_KEYS = ("a8_m_s2", "eu_zone", "total_value_m_s2", "total_vdv_m_s1
                        "time_to_action_s", "npts_to_patient_vertical_rms_ratio", "floor_to_patient_vertical_rms_ratio")
 
 
+#: summary.json ``npts_motion`` keys (:mod:`npts_roll.analysis.motion`), campaign.csv columns as they are.
+MOTION_KEYS = tuple(f"{k}_{stat}_{unit}" for k, (_, unit) in CHANNELS.items() for stat in ("rms", "range"))
+
+
 #: summary.json ``transmission`` pairs (measured H1) and the keys of each that campaign.csv carries,
 #: as ``transmission_<pair>_<key>``; ``transmission`` itself says "measured" or "not measured".
 TRANSMISSION_PAIRS = tuple(PAIRS)
@@ -276,6 +291,7 @@ def summary_columns(summary: Mapping[str, Any], psd_csv: Path) -> dict[str, Any]
         "patient_lateral_a_w_rms_m_s2": lat.get("a_w_rms_m_s2"),
         "patient_lateral_health_zone": lat.get("health_zone"),
         **{f"patient_{k}": limits.get(k) for k in EXPOSURE_LIMIT_KEYS},
+        **{k: (summary.get("npts_motion") or {}).get(k) for k in MOTION_KEYS},
     }
     psd = read_psd_csv(psd_csv)  # once, for the predicted and the measured peaks
     cols.update(psd_peaks(psd, summary.get("psd_peak_hz") or {}))

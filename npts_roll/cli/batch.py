@@ -55,7 +55,20 @@ def add_batch_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --fit: parameters to fit, among K,C,k,c,Ix,d,r,h (default K,C,k,c)")
     parser.add_argument("--fit-band", nargs=2, type=float, default=(1.0, 30.0), metavar=("LO", "HI"),
                         help="with --fit: band of the spectral match [Hz] (default 1 30)")
+    design = parser.add_mutually_exclusive_group()
+    design.add_argument("--sweep", action="append", default=[], metavar="NAME=V1,V2,...",
+                        help="a design study: run every recording under every value of the parameter NAME "
+                        "(model.k_n_per_m=4000,8000,16000; any model or conditioning parameter); several --sweep "
+                        "make a grid of their values; writes DIR/design.csv and DIR/design.png")
+    design.add_argument("--designs", metavar="FILE",
+                        help="a design study of a list of designs: a CSV file whose header names parameters and "
+                        "whose rows are the designs")
     parser.add_argument("--no-resume", action="store_true", help="run every recording again, even those already done")
+    parser.add_argument("--retry-failed", action="store_true",
+                        help="run again the recordings whose earlier run failed on their input (a corrupt bag, a "
+                        "parameter refused); without it their failure is kept, row and all, until the recording's "
+                        "file, its settings or npts_roll's version change. A recording whose worker died or that "
+                        "hit a bug is always run again")
     parser.add_argument("--strict", action="store_true",
                         help=f"exit {STRICT_EXIT} when any recording's numbers carry a caveat (campaign.csv: caveats)")
 
@@ -73,7 +86,9 @@ def _output_dir(out: Path) -> None:
 
 def run_batch(args: argparse.Namespace) -> int:
     from ..batch.inputs import collect, resolve_values, unique_names
+    from ..batch.sweep import Design, grid, read_designs, swept_parameters
     from ..batch.task import Job, Recording, fingerprint
+    from ..jobs.settings import Settings
 
     if args.workers is not None and args.workers < 1:
         raise ParameterError(f"--workers must be at least 1, got {args.workers}")
@@ -104,8 +119,21 @@ def run_batch(args: argparse.Namespace) -> int:
     entries = collect(args.inputs, skip=out, notes=notes)
     values = [resolve_values(e, base_values) for e in entries]
     names = unique_names(entries, values)
+    designs: list[Design] = read_designs(Path(args.designs)) if args.designs else grid(args.sweep) if args.sweep else []
     recordings = []
-    for entry, name, vals in zip(entries, names, values, strict=True):
+    # One task per recording and design: a recording's designs side by side, the first design first.
+    runs: list[Design | None] = [*designs] or [None]
+    pairs = [(e, n, v, d) for e, n, v in zip(entries, names, values, strict=True) for d in runs]
+    for entry, base_name, base_vals, design in pairs:
+        name, vals = base_name, base_vals
+        if design is not None:
+            # The design is the strongest setting of the run; checked as a whole, as any row's.
+            name = design.directory(base_name)
+            try:
+                checked = Settings.from_values({**base_vals, **design.values}).values
+                vals = {k: checked[k] for k in base_vals}
+            except (ParameterError, InputDataError) as exc:
+                raise type(exc)(f"{entry.source} under design {design.name}: {exc}") from None
         # The campaign's --topic names the bags' topic; a CSV recording has none.
         topic = entry.topic or (None if is_csv(entry.path) else args.topic)
         if entry.topic and is_csv(entry.path):
@@ -113,7 +141,8 @@ def run_batch(args: argparse.Namespace) -> int:
                                  "topic cell empty")
         # Absolute: a worker of an existing cluster runs in a directory of its own.
         path = os.path.abspath(entry.path)
-        recordings.append(Recording(name, path, entry.labels, vals, topic, fingerprint(path, vals, topic, job)))
+        recordings.append(Recording(name, path, entry.labels, vals, topic, fingerprint(path, vals, topic, job),
+                                    recording=base_name, design="" if design is None else design.name))
     for rec in recordings:
         # --out the recordings' own folder: a rosbag2 directory would be its own output directory.
         target, source = (out / rec.name).resolve(), Path(rec.path).resolve()
@@ -139,14 +168,20 @@ def run_batch(args: argparse.Namespace) -> int:
         rows, reused = run_campaign(
             recordings, job, out,
             lambda: dask_client(workers=args.workers, scheduler=args.scheduler, memory_limit=args.memory_limit),
-            resume=not args.no_resume)
+            resume=not args.no_resume, retry_failed=args.retry_failed,
+            # One recording to run, on this machine and no worker memory limit to keep: no cluster.
+            in_process=args.scheduler is None and args.memory_limit is None)
     except KeyboardInterrupt as exc:
         exc.add_note(f"the cluster is shut down; recordings finished are kept in {out} and a rerun reuses them")
         raise
     # The settings rows differ by (a manifest's parameter columns, params files) are columns of their own.
-    varying = varying_settings([r.values for r in recordings])
+    swept = swept_parameters(designs)
+    varying = [*swept, *(k for k in varying_settings([r.values for r in recordings]) if k not in swept)]
     by_name = {r.name: r for r in recordings}
     rows = [{**row, "settings": {k: by_name[row["name"]].values[k] for k in varying}} for row in rows]
+    if designs:  # which recording and which design a row is, as columns of their own
+        rows = [{**row, "recording": by_name[row["name"]].recording, "design": by_name[row["name"]].design}
+                for row in rows]
     # A partial rerun adds to the campaign: rows of recordings it did not include are kept.
     rows, kept = merge_rows(previous, rows, fit_free=fit_free)
     if kept:
@@ -164,9 +199,18 @@ def run_batch(args: argparse.Namespace) -> int:
     os.replace(tmp, png_path)
     failed = [r for r in rows if r.get("status") != "ok"]
     caveated = [r for r in rows if r.get("status") == "ok" and r.get("caveat_kinds")]
-    print(json.dumps({"recordings": len(rows), "ok": len(rows) - len(failed), "failed": len(failed),
-                      "reused": reused, "kept_from_earlier": kept, "with_caveats": len(caveated),
-                      "campaign_csv": str(csv_path), "campaign_png": str(png_path)}))
+    report = {"recordings": len(rows), "ok": len(rows) - len(failed), "failed": len(failed),
+              "reused": reused, "kept_from_earlier": kept, "with_caveats": len(caveated),
+              "campaign_csv": str(csv_path), "campaign_png": str(png_path)}
+    if designs:
+        from ..batch.design import design_table, plot_design, write_design_csv
+
+        # This run's designs only, over this run's pairs: a table kept from an earlier study is not mixed in.
+        this_run = {r.name for r in recordings}
+        table = design_table([r for r in rows if r["name"] in this_run], designs, label=label)
+        report.update(designs=len(designs), design_csv=str(write_design_csv(out / "design.csv", table, swept)),
+                      design_png=str(plot_design(out / "design.png", table)))
+    print(json.dumps(report))
     if failed:
         return 1
     if args.strict and caveated:

@@ -196,11 +196,13 @@ def test_a_failed_recording_keeps_its_failure_until_its_file_changes_or_retry_fa
     assert first.returncode == 1, first.stderr
     error = {r["name"]: r for r in read_rows(out / "campaign.csv")}["broken"]["error"]
     assert error
+    drawn = (out / "campaign.png").stat().st_mtime_ns
     again = cli(*args)
     assert again.returncode == 1, again.stderr
     assert json.loads(again.stdout)["reused"] == 2
     assert "1 recordings failed before on the same input" in again.stderr and "--retry-failed" in again.stderr
     assert {r["name"]: r for r in read_rows(out / "campaign.csv")}["broken"]["error"] == error
+    assert (out / "campaign.png").stat().st_mtime_ns == drawn  # nothing ran, the table is the same: not redrawn
     retried = cli(*args, "--retry-failed")
     assert retried.returncode == 1, retried.stderr
     assert json.loads(retried.stdout)["reused"] == 1
@@ -209,4 +211,18 @@ def test_a_failed_recording_keeps_its_failure_until_its_file_changes_or_retry_fa
     assert mended.returncode == 0, mended.stderr
     assert json.loads(mended.stdout)["reused"] == 1
     assert not (out / "failures.json").exists()
+    assert (out / "campaign.png").stat().st_mtime_ns != drawn
     assert "--retry-failed" in cli("batch", "--help").stdout
+
+
+def test_a_campaign_without_fit_does_not_import_the_fit() -> None:
+    from npts_roll.analysis.identify import DEFAULT_FREE
+    from npts_roll.batch.task import FIT_FREE
+
+    assert FIT_FREE == DEFAULT_FREE  # written out in task.py so that the fit's module stays unimported
+    probe = ("import sys, npts_roll.cli.batch, npts_roll.batch.task, npts_roll.batch.campaign; "
+             "print(sorted(m for m in ('scipy.optimize', 'npts_roll.analysis.identify') if m in sys.modules))")
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, check=False,
+                          env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]"

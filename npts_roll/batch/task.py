@@ -32,7 +32,6 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
-from ..analysis.identify import DEFAULT_FREE, FitConfig
 from ..analysis.monitoring import SPECTRA
 from ..analysis.motion import CHANNELS
 from ..analysis.time_history import ShockSettings
@@ -40,7 +39,6 @@ from ..analysis.transmission import PAIRS
 from ..core.errors import BagError, FitError, InputDataError, NptsRollError, ParameterError
 from ..io.csvio import CsvOptions
 from ..jobs.caveats import caveats
-from ..jobs.fit import fit_bag
 from ..jobs.replay import NPTS_TOPIC, PATIENT_TOPIC, offline, psd_csv_column, read_psd_csv
 from ..jobs.settings import Settings
 from ..jobs.timeseries import DEFAULT_CSV_RATE_HZ
@@ -60,6 +58,12 @@ OK, ERROR = "ok", "error"
 INPUT_FAILURE = "_input_failure"
 
 
+#: The fit's free parameters by default: :data:`npts_roll.analysis.identify.DEFAULT_FREE` (a test
+#: holds them equal), written out so that a campaign without ``--fit`` never imports the fit
+#: (scipy.optimize and scipy.signal: about a second of every process's start, main and workers).
+FIT_FREE: tuple[str, ...] = ("K_n_per_m", "C_ns_per_m", "k_n_per_m", "c_ns_per_m")
+
+
 @dataclass(frozen=True)
 class Job:
     """What every recording of the campaign gets done, beside its own settings."""
@@ -70,7 +74,7 @@ class Job:
     csv: CsvOptions = field(default_factory=CsvOptions)
     fit: bool = False
     fit_band_hz: tuple[float, float] = (1.0, 30.0)
-    fit_free: tuple[str, ...] = DEFAULT_FREE
+    fit_free: tuple[str, ...] = FIT_FREE
     #: The time history's shock events and timeseries.csv, as ``replay --offline`` takes them.
     shocks: ShockSettings = field(default_factory=ShockSettings)
     timeseries_csv: bool = False
@@ -327,6 +331,9 @@ def fit_columns(rec: Recording, job: Job, settings: Settings, summary: Mapping[s
     """``npts-roll fit``'s result where the recording holds measured IMUs; ``not measured`` otherwise."""
     if not summary.get("measured_psd_peak_hz"):
         return {"fit_status": "not measured"}
+    from ..analysis.identify import FitConfig
+    from ..jobs.fit import fit_bag
+
     try:
         result = fit_bag(rec.path, floor_topic=rec.topic, npts_topic=NPTS_TOPIC, patient_topic=PATIENT_TOPIC,
                          initial=settings.params, config=FitConfig(band_hz=job.fit_band_hz, free=job.fit_free),

@@ -14,7 +14,6 @@ import os
 import sys
 from pathlib import Path
 
-from ..analysis.identify import ALIASES, DEFAULT_FREE
 from ..core.errors import FitError, InputDataError, OutputError, ParameterError
 from ..io.csvio import add_csv_arguments, csv_options, is_csv
 from ..jobs.caveats import STRICT_EXIT
@@ -51,7 +50,7 @@ def add_batch_arguments(parser: argparse.ArgumentParser) -> None:
     add_csv_arguments(parser)
     parser.add_argument("--fit", action="store_true",
                         help="also fit stiffness and damping where a bag holds measured /npts/imu or /patient/imu")
-    parser.add_argument("--fit-free", default=",".join(k for k, v in ALIASES.items() if v in DEFAULT_FREE),
+    parser.add_argument("--fit-free", default=None,
                         help="with --fit: parameters to fit, among K,C,k,c,Ix,d,r,h (default K,C,k,c)")
     parser.add_argument("--fit-band", nargs=2, type=float, default=(1.0, 30.0), metavar=("LO", "HI"),
                         help="with --fit: band of the spectral match [Hz] (default 1 30)")
@@ -84,10 +83,17 @@ def _output_dir(out: Path) -> None:
         raise OutputError(f"output directory {out} is not writable")
 
 
+def _read_bytes(path: Path) -> bytes | None:
+    try:
+        return path.read_bytes()
+    except OSError:
+        return None
+
+
 def run_batch(args: argparse.Namespace) -> int:
     from ..batch.inputs import collect, resolve_values, unique_names
     from ..batch.sweep import Design, grid, read_designs, swept_parameters
-    from ..batch.task import Job, Recording, fingerprint
+    from ..batch.task import FIT_FREE, Job, Recording, fingerprint
     from ..jobs.settings import Settings
 
     if args.workers is not None and args.workers < 1:
@@ -104,14 +110,19 @@ def run_batch(args: argparse.Namespace) -> int:
         except (ValueError, TypeError):
             raise ParameterError(f"--memory-limit: {args.memory_limit!r} is not a size; write it as 2GiB, "
                                  "500MB or auto") from None
-    free = [n.strip() for n in args.fit_free.split(",") if n.strip()]
-    unknown = [n for n in free if n not in ALIASES]
-    if unknown:
-        raise FitError(f"--fit-free: unknown parameter(s) {', '.join(unknown)}; choose among {', '.join(ALIASES)}")
+    free_params = FIT_FREE
+    if args.fit_free is not None:  # the fit's module only when asked for: its imports take a second
+        from ..analysis.identify import ALIASES
+
+        free = [n.strip() for n in args.fit_free.split(",") if n.strip()]
+        unknown = [n for n in free if n not in ALIASES]
+        if unknown:
+            raise FitError(f"--fit-free: unknown parameter(s) {', '.join(unknown)}; choose among {', '.join(ALIASES)}")
+        free_params = tuple(ALIASES[n] for n in free)
     series = series_options(args)
     job = Job(write_mcap=not args.no_predictions, plot=not args.no_plot, resample_hz=args.resample,
               csv=csv_options(args), fit=args.fit, fit_band_hz=(args.fit_band[0], args.fit_band[1]),
-              fit_free=tuple(ALIASES[n] for n in free), shocks=series.shocks,
+              fit_free=free_params, shocks=series.shocks,
               timeseries_csv=series.timeseries_csv, csv_rate_hz=series.csv_rate_hz)
     out = Path(os.path.abspath(args.out))
     base_values = flat_values(settings_from(args.params, settings_overrides(args)))
@@ -188,15 +199,19 @@ def run_batch(args: argparse.Namespace) -> int:
         print(f"npts-roll batch: note: campaign.csv keeps {kept} rows of an earlier run that this one did not "
               f"include ({len(rows)} rows in all); delete {out / 'campaign.csv'} to start the table afresh",
               file=sys.stderr, flush=True)
+    before = _read_bytes(out / "campaign.csv")
     csv_path = write_campaign_csv(out / "campaign.csv", rows, fit_free=fit_free)
     png_path = out / "campaign.png"
-    from ..batch.plot import plot_campaign
-
     labels = label_names(rows)
     label = next((k for k in labels if any(r.get("labels", {}).get(k) for r in rows)), None)
-    tmp = out / f".campaign.partial-{os.getpid()}.png"
-    plot_campaign(tmp, rows, out, label=label)
-    os.replace(tmp, png_path)
+    # A rerun that ran nothing and left the table as it was byte for byte draws the same figure:
+    # matplotlib's import and the drawing were most of its seconds (docs/campaigns.md).
+    if not (reused == len(recordings) and before == csv_path.read_bytes() and png_path.is_file()):
+        from ..batch.plot import plot_campaign
+
+        tmp = out / f".campaign.partial-{os.getpid()}.png"
+        plot_campaign(tmp, rows, out, label=label)
+        os.replace(tmp, png_path)
     failed = [r for r in rows if r.get("status") != "ok"]
     caveated = [r for r in rows if r.get("status") == "ok" and r.get("caveat_kinds")]
     report = {"recordings": len(rows), "ok": len(rows) - len(failed), "failed": len(failed),
@@ -208,8 +223,12 @@ def run_batch(args: argparse.Namespace) -> int:
         # This run's designs only, over this run's pairs: a table kept from an earlier study is not mixed in.
         this_run = {r.name for r in recordings}
         table = design_table([r for r in rows if r["name"] in this_run], designs, label=label)
-        report.update(designs=len(designs), design_csv=str(write_design_csv(out / "design.csv", table, swept)),
-                      design_png=str(plot_design(out / "design.png", table)))
+        before = _read_bytes(out / "design.csv")
+        design_csv = write_design_csv(out / "design.csv", table, swept)
+        design_png = out / "design.png"
+        if not (reused == len(recordings) and before == design_csv.read_bytes() and design_png.is_file()):
+            plot_design(design_png, table)
+        report.update(designs=len(designs), design_csv=str(design_csv), design_png=str(design_png))
     print(json.dumps(report))
     if failed:
         return 1

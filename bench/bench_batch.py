@@ -14,6 +14,13 @@ All measured in one run, side by side:
   RSS (``getrusage`` ru_maxrss, read in the worker with ``client.run``) above its warm RSS, which
   grows with the record's length; scaled to an hour.
 
+* fixed costs (``--only fixed``): where the seconds of a small campaign go, interleaved rounds
+  (median of each): ``replay --offline`` of a 5 s record; ``batch`` of it (one recording to run:
+  in the batch process, no cluster); the same with ``--memory-limit auto`` (which keeps the
+  cluster); a rerun of the finished campaign; a rerun of a campaign of one good and one broken
+  recording (the failure kept); a LocalCluster of 2 workers started and closed alone; the
+  imports of a worker's first task (``npts_roll.jobs.replay``) and of ``distributed``.
+
     python bench/bench_batch.py [--n 8] [--rounds 3] [--duration 60] [--rate 500] [--dir out/bench_batch]
 """
 
@@ -167,6 +174,50 @@ def memory(work: Path) -> None:
     print(json.dumps({"mb_per_record_s_1khz": per_s, "worker_base_mb": b2, "peak_278s_mb": p2}))
 
 
+def _median(xs: list[float]) -> float:
+    return sorted(xs)[len(xs) // 2]
+
+
+def fixed(work: Path, rounds: int) -> None:
+    print(f"fixed costs: load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores", flush=True)
+    one = _bag(work / "fixed" / "five", 11, 5.0, 1000.0)
+    broken = work / "fixed" / "broken.mcap"
+    data = next(one.glob("*.mcap")).read_bytes()
+    broken.write_bytes(data[: len(data) // 3])
+    cluster = ("from distributed import LocalCluster, Client\n"
+               "c = LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=':0'); Client(c).close(); c.close()")
+    times: dict[str, list[float]] = {}
+    for r in range(rounds):
+        for label, args in (
+            ("replay --offline, 5 s", [*CLI, "replay", str(one), "--offline", "--out", str(work / "fixed" / f"r{r}")]),
+            ("batch of it (no cluster)", [*CLI, "batch", str(one), "--out", str(work / "fixed" / f"b{r}")]),
+            ("rerun of that batch", [*CLI, "batch", str(one), "--out", str(work / "fixed" / f"b{r}")]),
+            ("batch of it on a cluster", [*CLI, "batch", str(one), "--out", str(work / "fixed" / f"c{r}"),
+                                          "--memory-limit", "auto"]),
+            ("LocalCluster(2) start+close", [sys.executable, "-c", cluster]),
+            ("import npts_roll.jobs.replay", [sys.executable, "-c", "import npts_roll.jobs.replay"]),
+            ("import distributed", [sys.executable, "-c", "import distributed"]),
+        ):
+            shutil.rmtree(work / "fixed" / f"r{r}", ignore_errors=True)
+            if label.startswith("batch of it"):
+                shutil.rmtree(args[args.index("--out") + 1], ignore_errors=True)
+            times.setdefault(label, []).append(_timed(args))
+        out = work / "fixed" / f"f{r}"
+        shutil.rmtree(out, ignore_errors=True)
+        for label in ("good+broken, first run", "good+broken, rerun"):
+            t0 = time.perf_counter()
+            subprocess.run([*CLI, "batch", str(one), str(broken), "--out", str(out)], capture_output=True, check=False)
+            times.setdefault(label, []).append(time.perf_counter() - t0)
+    for label, xs in times.items():
+        print(f"  {label:32s} {_median(xs):6.2f} s (median of {len(xs)})")
+    m = {k: _median(v) for k, v in times.items()}
+    print(f"  batch - replay: {m['batch of it (no cluster)'] - m['replay --offline, 5 s']:+.2f} s (goal <= 1.5); "
+          f"with a cluster {m['batch of it on a cluster'] - m['replay --offline, 5 s']:+.2f} s")
+    print(f"  reruns over first runs: {m['rerun of that batch'] / m['batch of it (no cluster)']:.2f}, "
+          f"{m['good+broken, rerun'] / m['good+broken, first run']:.2f} (goal <= 0.33)")
+    print(f"  load average after: {os.getloadavg()[0]:.2f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--n", type=int, default=8, help="recordings (default 8)")
@@ -175,9 +226,15 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds of the throughput runs (default 3)")
     parser.add_argument("--tasks", type=int, default=40, help="tasks of the overhead measurement (default 40)")
     parser.add_argument("--dir", type=Path, default=Path("out/bench_batch"))
-    parser.add_argument("--skip", nargs="*", default=[], choices=["throughput", "overhead", "memory"])
+    parser.add_argument("--skip", nargs="*", default=[], choices=["throughput", "overhead", "memory", "fixed"])
+    parser.add_argument("--only", choices=["throughput", "overhead", "memory", "fixed"],
+                        help="run this part alone")
     args = parser.parse_args()
+    if args.only:
+        args.skip = [p for p in ("throughput", "overhead", "memory", "fixed") if p != args.only]
     args.dir.mkdir(parents=True, exist_ok=True)
+    if "fixed" not in args.skip:
+        fixed(args.dir, args.rounds)
     if "throughput" not in args.skip:
         throughput(args.dir, args.n, args.duration, args.rate, args.rounds)
     if "overhead" not in args.skip:

@@ -8,7 +8,6 @@ a corrupt recording. Every number of a row is checked against the ``summary.json
 from __future__ import annotations
 
 import contextlib
-import csv
 import json
 import os
 import shutil
@@ -21,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import psutil
 import pytest
+from batch_helpers import FROM_SUMMARY, REPO, cli, dig, read_rows
 
 from npts_roll.batch.inputs import collect, unique_names
 from npts_roll.batch.plot import campaign_figure, caveats, short_names
@@ -28,32 +28,8 @@ from npts_roll.core.params import RollParams
 from npts_roll.jobs.makebag import BagSpec, make_bag
 from npts_roll.jobs.settings import Settings, flat_values
 
-REPO = Path(__file__).resolve().parents[1]
 BUNDLED = REPO / "bags" / "arterial_small"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-#: campaign.csv column -> where the single replay's summary.json has the same number.
-FROM_SUMMARY = {
-    "duration_s": ("record_duration_s",),
-    "rate_hz": ("fs_hz",),
-    "messages_read": ("messages_read",),
-    "answered": ("answered",),
-    "band_limit_hz": ("band_limit_hz",),
-    "floor_vertical_rms_m_s2": ("floor_vertical_rms_m_s2",),
-    "patient_vertical_a_w_rms_m_s2": ("iso2631", "patient_vertical", "a_w_rms_m_s2"),
-    "patient_vertical_vdv_m_s175": ("iso2631", "patient_vertical", "vdv_m_s175"),
-    "patient_vertical_mtvv_exp_m_s2": ("iso2631", "patient_vertical", "mtvv_exp_m_s2"),
-    "patient_vertical_crest_factor": ("iso2631", "patient_vertical", "crest_factor"),
-    "patient_lateral_a_w_rms_m_s2": ("iso2631", "patient_lateral", "a_w_rms_m_s2"),
-    "psd_patient_vertical_peak_hz": ("psd_peak_hz", "patient_vertical"),
-    "psd_npts_roll_peak_hz": ("psd_peak_hz", "npts_roll"),
-    "measured_psd_npts_vertical_peak_hz": ("measured_psd_peak_hz", "npts_vertical"),
-}
-
-
-def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    return subprocess.run([sys.executable, "-m", "npts_roll.cli.main", *args], capture_output=True, text=True,
-                          timeout=timeout, env=env)
 
 
 def small_bag(path: Path, seed: int, *, duration_s: float = 10.0, rate_hz: float = 200.0, measured: bool = True) -> Path:
@@ -72,18 +48,6 @@ def logger_csv(path: Path) -> Path:
     data = np.column_stack([t, np.zeros_like(t), ay, az, gx, np.zeros_like(t), np.zeros_like(t)])
     np.savetxt(path, data, delimiter=",", header="t,ax,ay,az,gx,gy,gz", comments="", fmt="%.9g")
     return path
-
-
-def read_rows(path: Path) -> list[dict[str, str]]:
-    with path.open(newline="") as fh:
-        return list(csv.DictReader(fh))
-
-
-def dig(doc: dict[str, object], keys: tuple[str, ...]) -> object:
-    value: object = doc
-    for k in keys:
-        value = value[k]  # type: ignore[index]
-    return value
 
 
 @pytest.fixture(scope="module")

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from batch_helpers import FROM_SUMMARY, REPO, cli, dig, read_rows
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
-from test_batch import FROM_SUMMARY, REPO, cli, dig, read_rows
 
 from npts_roll.analysis.motion import MotionMeter
 from npts_roll.core.params import RollParams

@@ -216,8 +216,8 @@ def part_make_bag(work: Path, lengths_s: list[float]) -> None:
         print(f"  {length:7g} s: {wall:7.0f} s, peak {peak / 1024:6.0f} MB", flush=True)
     base = peaks[0]
     for length, peak in zip(lengths_s[1:], peaks[1:], strict=True):
-        print(f"  {length:g} s over {lengths_s[0]:g} s: {peak / base:.2f}x (goal <= 1.2); "
-              f"{peak / 1024 / 1024:.2f} GB (goal < 1)")
+        print(f"  {length:g} s over {lengths_s[0]:g} s: {peak / base:.2f}x; {peak / 1024 / 1024:.2f} GB")
+    print("  goals: 2400 s at most 1.2x 600 s; 8 h (28800 s) under 1 GB")
 
 
 def main() -> None:

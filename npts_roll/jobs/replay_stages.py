@@ -40,6 +40,7 @@ import numpy as np
 
 from ..analysis.iso2631 import FULL_BAND_FS_HZ, ISO_BAND_HZ, MIN_FS_HZ, band_limit_hz
 from ..analysis.monitoring import EXPOSURES, Exposure
+from ..analysis.motion import MotionMeter
 from ..analysis.spectra import Spectrum, adapt_welch
 from ..analysis.time_history import ShockSettings
 from ..analysis.trip import TripExposure, trip_exposure_limits
@@ -158,6 +159,7 @@ class _Modelled:
     model: ModelRun
     estimation: estimation_offline.EstimationResult | None  # with estimation.* settings
     gravity_check: GravityCheck | None
+    motion: dict[str, float | None]  # the NPTS's travel (analysis/motion.py), the cost side of a design study
 
 
 @dataclass(frozen=True)
@@ -289,7 +291,10 @@ def _run_model(job: _Job, conditioned: _Conditioned, spilled: SpilledInput, scra
                 estimator.attach_measured(site, ((rec["t"], rec["acc"], rec["gyro"])
                                                  for rec in spill.chunks(chunk_samples)))
 
+        motion = MotionMeter()
+
         def writer(pred: Predictions) -> int:
+            motion.push(pred.state)
             if estimator is not None:
                 estimator.push_predictions(pred)  # its messages are counted in estimator.written
             if sink is None:
@@ -305,7 +310,7 @@ def _run_model(job: _Job, conditioned: _Conditioned, spilled: SpilledInput, scra
     gravity_check = gravity_record_check(spilled, conditioned.up, pipe.conditioning,
                                          vehicle_from_sensor_axes=pipe.vehicle_from_sensor if pipe.level_rpy_rad else None,
                                          chunk_samples=chunk_samples)
-    return _Modelled(model, estimation, gravity_check)
+    return _Modelled(model, estimation, gravity_check, motion.summary())
 
 
 def _analyse(job: _Job, conditioned: _Conditioned, modelled: _Modelled, spilled: SpilledInput) -> _Analysed:
@@ -494,6 +499,7 @@ def _summary(job: _Job, spilled: SpilledInput, conditioned: _Conditioned, modell
     if estimation is not None:
         summary["estimation"] = estimation.summary()
     summary["transmission"] = analysed.transmission.summary
+    summary["npts_motion"] = modelled.motion
     null_unmeasured(summary, channels)
     # Nothing is lost: every message read was decoded or counted as not decodable, and every sample
     # handed to the pipeline (the decoded ones, or the resampled grid) was answered or rejected.

@@ -83,12 +83,17 @@ class EstimateClient:
 
 def offline_estimates(rt: Any) -> tuple[np.ndarray, Predictions]:
     """The offline Estimator's estimates of the road test (floor and NPTS IMUs, max_delay_s 5)."""
+    t, pred, _ = offline_estimator(rt)
+    return t, pred
+
+
+def offline_estimator(rt: Any) -> tuple[np.ndarray, Predictions, Estimator]:
     _, pred = Pipeline().push_batch(rt.floor.stamp_ns, rt.floor.acc, rt.floor.gyro)
     est = Estimator(config=EstimatorConfig(measure=("npts",), max_delay_s=5.0))
     est.push_measured_batch("npts", rt.npts.stamp_ns, rt.npts.acc, rt.npts.gyro)
     est.push_floor(pred.stamp_ns, pred.status, pred.raw)
     t, rows = est.take()
-    return t, Predictions.from_rows(t, np.zeros(t.size, dtype=np.int8), rows[:, :18])
+    return t, Predictions.from_rows(t, np.zeros(t.size, dtype=np.int8), rows[:, :18]), est
 
 
 def test_node_estimates_equal_the_offline_estimator(harness: Harness) -> None:
@@ -116,7 +121,7 @@ def test_node_estimates_equal_the_offline_estimator(harness: Harness) -> None:
         client.close()
     assert code == 130, proc.output  # SIGINT: 130, as docs/cli.md says
 
-    t, offline = offline_estimates(rt)
+    t, offline, offline_est = offline_estimator(rt)
     stamps = sorted(client.npts)
     idx = np.searchsorted(t, stamps)
     assert np.array_equal(t[idx], stamps)
@@ -133,12 +138,15 @@ def test_node_estimates_equal_the_offline_estimator(harness: Harness) -> None:
     values = dict(zip(msg.name, msg.position, strict=True))
     assert values["K_n_per_m"] == pytest.approx(TRUTH.K_n_per_m, rel=0.05)
     assert values["K_n_per_m.resolved"] == 1.0
-    assert values["k_n_per_m"] == pytest.approx(RollParams().k_n_per_m, rel=1e-9)
-    assert values["k_n_per_m.resolved"] == 0.0
+    # The mattress (at its prior here) and where the patient estimate comes from, as offline.
+    final = {p.name: p for p in offline_est.parameters()}
+    assert values["k_n_per_m.resolved"] == float(final["k_n_per_m"].resolved)
+    assert values["patient.from_filter"] == float(offline_est.patient_from_filter)
+    assert values["numerical_restarts"] == 0.0
     last = client.diag[-1]
     kv = {v.key: v.value for v in last.values}
     assert "fit.nis_per_dof" in kv and "parameter.K_n_per_m" in kv
-    assert "unresolved (held at prior)" in kv["parameter.k_n_per_m"]
+    assert (kv["patient.source"] == "filter") is offline_est.patient_from_filter
     assert float(kv["measurements.updates"]) > 0
 
 
@@ -296,3 +304,52 @@ def test_a_body_imu_high_passed_unlike_the_floor_is_not_measured_and_says_why() 
     note = TransmissionPath._settings_note(other)
     assert note.startswith("not measured: estimation.npts_imu.highpass_hz 0.5 Hz is not the floor's "
                            "conditioning.highpass_hz 0.05 Hz")
+
+
+def test_a_measured_imu_that_stops_is_warned_within_5_s_with_the_reason(harness: Harness) -> None:
+    """Over DDS, in real time: floor and NPTS IMUs for 4 s, then the NPTS IMU stops while the
+    floor goes on; the node's estimation status WARNs within 5 s that it has no NPTS sample, and
+    said nothing of the kind before."""
+    import time
+
+    ns = f"/t_est_blind_{next(_NS)}"
+    rate = 200.0
+    rt = road_test(TRUTH, duration_s=10.0, rate_hz=rate, seed=14)
+    proc = NodeProcess(node_command(ns, *LOSSLESS_ARGS, "estimation.measure:=npts/imu"))
+    client = EstimateClient(harness, ns)
+    stop_at = int(4.0 * rate)
+    stopped_wall = None
+    try:
+        proc.wait_for("npts_roll roll_node ready")
+        harness.spin_until(lambda: client.floor_pub.get_subscription_count() >= 1
+                           and client.npts_imu_pub.get_subscription_count() >= 1
+                           and client.subs[0].get_publisher_count() >= 1, START_TIMEOUT_S, "discovery")
+        n = rt.floor.stamp_ns.size
+        chunk = int(rate / 10)
+        start = time.monotonic()
+        for lo in range(0, n, chunk):  # 0.1 s of samples every 0.1 s of wall time
+            hi = min(n, lo + chunk)
+            if lo < stop_at:
+                client.publish(client.npts_imu_pub, rt.npts, lo, min(hi, stop_at))
+            elif stopped_wall is None:
+                stopped_wall = time.monotonic()
+                seen_before = len(client.diag)
+            client.publish(client.floor_pub, rt.floor, lo, hi)
+            harness.spin_until(after(max(0.0, start + (lo + chunk) / rate - time.monotonic())), 2.0, "pacing")
+        harness.spin_until(after(1.2), 3.0, "one more diagnostics period")
+    finally:
+        proc.stop(signal.SIGINT)
+        client.close()
+    assert stopped_wall is not None
+    before = client.diag[:seen_before]
+    after_stop = client.diag[seen_before:]
+    assert not any("no usable sample" in d.message for d in before), [d.message for d in before]
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    warned = [d for d in after_stop if d.level == DiagnosticStatus.WARN and "no usable sample from the npts IMU" in d.message]
+    assert warned, [d.message for d in after_stop]
+    # Within 5 s of floor time after the NPTS IMU's last sample (the status's own clock).
+    kv = {v.key: v.value for v in warned[0].values}
+    assert "silent(npts)" in kv["blind"]
+    first_index = after_stop.index(warned[0])
+    assert first_index <= 5, [d.message for d in after_stop]  # 1 Hz statuses: within 5 s of wall time

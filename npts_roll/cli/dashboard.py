@@ -10,7 +10,8 @@ answer only requests whose ``Host`` and ``Origin`` are the dashboard's own (``--
 local CA made once in ``--state-dir``) and pairing (a token made at start or kept in
 ``--token-file``; the console shows the pairing URL and its QR code). ``--require-pairing`` turns
 network mode on for a loopback address too. Network mode without them refuses to start unless
-``--insecure``. SIGHUP makes a new token (written to ``--token-file``) and revokes every session.
+``--insecure``. SIGHUP makes a new token (written to ``--token-file``) and revokes every session;
+SIGUSR1 lists the paired devices' sessions on the console.
 SIGINT and SIGTERM stop the servers and the subscriptions and exit 130 / 143 (the command line's
 own handling, ``npts_roll.cli.main``).
 """
@@ -89,10 +90,13 @@ def add_dashboard_arguments(parser: argparse.ArgumentParser) -> None:
                         help="where the local CA and server certificate are kept (default "
                         "$XDG_STATE_HOME/npts-roll or ~/.local/state/npts-roll)")
     parser.add_argument("--token-file", type=Path, default=None, metavar="FILE",
-                        help="keep the pairing token in FILE (0600; made when missing), so paired devices stay "
-                        "paired across restarts")
+                        help="keep the pairing token in FILE (0600; made when missing), and the paired devices' "
+                        "sessions in --state-dir, so paired devices stay paired across restarts")
     parser.add_argument("--rotate-token", action="store_true",
                         help="make a new pairing token (into --token-file): every device pairs again")
+    parser.add_argument("--show-token", action="store_true",
+                        help="print the pairing URL and QR code even when the output is not a terminal (a journal, a "
+                        "file); without it only the token's fingerprint goes there")
     parser.add_argument("--insecure", action="store_true",
                         help="serve off loopback without TLS and pairing: anyone on the network reads the data")
     parser.add_argument("--max-clients", type=int, default=MAX_CLIENTS, metavar="N",
@@ -149,10 +153,13 @@ def build_link(args: argparse.Namespace) -> tuple[Link, Any, list[str]]:
             token = pairing.new_token()
     elif args.rotate_token:
         raise ParameterError("--rotate-token: there is no pairing token on loopback (give --token-file)")
+    # With a kept token, the paired devices are kept too (signed sessions in the state directory).
+    store = (pairing.SessionStore(args.state_dir or default_state_dir())
+             if token is not None and args.token_file is not None else None)
     link = Link(
         hosts=tuple(hosts), allow_origins=tuple(args.allow_origin),
         ssl_context=tls.server_ssl_context(material) if material is not None else None,
-        pairing=pairing.Pairing(token) if token is not None else None,
+        pairing=pairing.Pairing(token, store=store) if token is not None else None,
         ca_pem=material.ca_cert_path.read_bytes() if material is not None and material.ca_cert_path else None,
         ca_fingerprint_sha256=material.ca_fingerprint_sha256 if material is not None else None,
         insecure=network and args.insecure, max_clients=args.max_clients, client_timeout_s=args.client_timeout)
@@ -210,11 +217,18 @@ def _serve(args: argparse.Namespace, dashboard: Dashboard, link: Link, token: An
         page = f"{scheme}://{url_host(shown)}:{dashboard.port}/"
 
         def announce_token(token: str) -> None:
-            from ..dashboard.pairing import pairing_url, qr_terminal
+            from ..dashboard.pairing import pairing_url, qr_terminal, token_fingerprint
 
-            url = pairing_url(page, token)
-            print(f"npts-roll dashboard: pairing URL (open it on the tablet, or scan the code):\n  {url}", flush=True)
-            print(qr_terminal(url), flush=True)
+            # The token is a password: on a terminal (a person reads it) or on request, never into
+            # a service's journal or a log file; there its fingerprint names it.
+            if args.show_token or sys.stdout.isatty():
+                url = pairing_url(page, token)
+                print(f"npts-roll dashboard: pairing URL (open it on the tablet, or scan the code):\n  {url}", flush=True)
+                print(qr_terminal(url), flush=True)
+            else:
+                where = f"it is in {args.token_file}" if args.token_file is not None else "give --token-file to keep it"
+                print(f"npts-roll dashboard: pairing token {token_fingerprint(token)} (its fingerprint): the token is "
+                      f"shown on a terminal only, or with --show-token; {where}", flush=True)
             print(f"npts-roll dashboard: a client without a browser presents the token: wss://{url_host(shown)}:"
                   f"{dashboard.foxglove_port}/?token=TOKEN or the header 'Authorization: Bearer TOKEN'", flush=True)
 
@@ -240,8 +254,17 @@ def _serve(args: argparse.Namespace, dashboard: Dashboard, link: Link, token: An
             _say("SIGHUP: a new pairing token; every session is revoked")
             announce_token(new)
 
+        def list_sessions(signum: int, frame: Any) -> None:
+            assert link.pairing is not None
+            sessions = link.pairing.sessions()
+            _say(f"SIGUSR1: {len(sessions)} paired device(s)" + (":" if sessions else ""))
+            for session in sessions:
+                _say(f"  session {session['id']}: {session['device']!r}, paired {session['opened']}, "
+                     f"{int(session['expires_in_s']) // 60} min left")  # type: ignore[call-overload]
+
         if link.pairing is not None and hasattr(signal, "SIGHUP"):
             signal.signal(signal.SIGHUP, rotate)
+            signal.signal(signal.SIGUSR1, list_sessions)
         spin_tap(tapped_topics(args.namespace), dashboard.on_message, on_tick=dashboard.on_tick, on_ready=ready,
                  wanted=dashboard.wanted_topics, ros_args=args.ros_args)
     return 0

@@ -45,11 +45,36 @@ class Refusal:
     reason: str
 
 
+def _always() -> bool:
+    return True
+
+
 @dataclass(frozen=True)
 class Admitted:
-    """A request let in, and on what ground: ``loopback``, ``session``, ``token`` or ``insecure``."""
+    """A request let in, and on what ground: ``loopback``, ``session``, ``token`` or ``insecure``;
+    ``still_valid()`` turns False when that credential is revoked or ends (a server closes the
+    connection then); ``device``/``session_id``: the paired device of a session."""
 
     credential: str
+    still_valid: Callable[[], bool] = _always
+    device: str = ""
+    session_id: str = ""
+
+
+#: A client's value in a log line is cut to this many characters.
+MAX_LOGGED_CHARS: Final = 120
+
+
+def loggable(text: object, limit: int = MAX_LOGGED_CHARS) -> str:
+    """``text`` as it may go into a console or log line when a client chose it: every character
+    that is not printable (ESC and the rest of C0 and C1, DEL, line and paragraph separators,
+    bidirectional overrides) written as a ``\\x..``/``\\u....`` escape, so no client can move the
+    cursor, clear the screen, draw a fake QR code or start a line of its own; and cut to
+    ``limit`` characters, with an ellipsis."""
+    raw = str(text)
+    cut = raw[:limit]
+    out = "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in cut)
+    return out + ("..." if len(raw) > limit else "")
 
 
 def host_name(text: str) -> str | None:
@@ -127,6 +152,10 @@ class Gate:
         key = origin_key(origin)
         return key is not None and (key in self.extra_origins or key in self.page_origins())
 
+    def say(self, line: str) -> None:
+        """One line on the dashboard's console (escaped: it may quote a client)."""
+        self._log(loggable(line, 400))
+
     def refuse(self, peer: str, what: str, refusal: Refusal) -> Refusal:
         """Log a refusal, once per peer address and status every LOG_EVERY_S (a flood of bad
         requests must not become a flood of log lines)."""
@@ -140,7 +169,9 @@ class Gate:
                 self._logged.pop(next(iter(self._logged)))
         if loud:
             more = f"; {quiet} more refused since the last line" if quiet else ""
-            self._log(f"refused {what} from {peer}: {refusal.reason} ({int(refusal.status)}){more}")
+            # what and reason hold values the client chose (a path, a header): escaped and cut.
+            self._log(f"refused {loggable(what)} from {loggable(peer, 60)}: {loggable(refusal.reason, 240)} "
+                      f"({int(refusal.status)}){more}")
         return refusal
 
     def check_site(self, headers: Mapping[str, str] | Any, peer: str, what: str) -> Refusal | None:
@@ -157,7 +188,7 @@ class Gate:
                                                        "dashboard's page nor an --allow-origin entry"))
         elif (headers.get("Sec-Fetch-Site") or "none").lower() not in ("same-origin", "none"):
             return self.refuse(peer, what, Refusal(HTTPStatus.FORBIDDEN, "a request of another site "
-                                                   f"(Sec-Fetch-Site {headers.get('Sec-Fetch-Site')})"))
+                                                   f"(Sec-Fetch-Site {headers.get('Sec-Fetch-Site')!r})"))
         return None
 
     def presented(self, headers: Mapping[str, str] | Any, target: str) -> tuple[str | None, str | None]:
@@ -170,15 +201,17 @@ class Gate:
         """A client's credential in network mode: its session cookie, else its token."""
         if self.pairing is None:
             return Admitted("insecure" if self.insecure else "loopback")
-        session, token = self.presented(headers, target)
-        if session is not None and self.pairing.check_session(session):
-            return Admitted("session")
+        session_value, token = self.presented(headers, target)
+        session = self.pairing.session_of(session_value)
+        if session is not None:
+            return Admitted("session", self.pairing.session_check(session.id), session.name, session.id)
         if token is None:
             return self.refuse(peer, what, Refusal(HTTPStatus.UNAUTHORIZED, "no session cookie and no token "
                                                    "(pair this device first)"))
+        still_valid = self.pairing.token_check()  # the token as it is before the check
         verdict = self.pairing.check_token(token, peer_ip(peer))
         if verdict.ok:
-            return Admitted("token")
+            return Admitted("token", still_valid)
         # The pairing logs wrong tokens itself, once per hold-off when rate-limited.
         if verdict.outcome is Outcome.RATE_LIMITED:
             return Refusal(HTTPStatus.TOO_MANY_REQUESTS, f"too many wrong tokens: wait {verdict.retry_after_s:.0f} s")

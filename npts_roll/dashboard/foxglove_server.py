@@ -55,6 +55,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from ..core.errors import OutputError
+from .listener import MAX_CONNECTIONS, MAX_PER_PEER, GuardedLoop, GuardedServer
 
 SUBPROTOCOLS: Final = ("foxglove.websocket.v1", "foxglove.sdk.v1")
 #: Data bytes queued per client before its oldest data messages are dropped (some seconds of
@@ -97,19 +98,33 @@ class Channel:
                 "schema": self.schema, "schemaEncoding": self.schema_encoding}
 
 
+@dataclass(frozen=True)
+class Admission:
+    """What a client was let in on: its credential's name (``session``, ``token``, ...), a
+    check that turns False when the credential is revoked or ends, and the paired device."""
+
+    credential: str
+    still_valid: Callable[[], bool]
+    device: str = ""
+    session_id: str = ""
+
+
 #: (request headers, request target, peer "host:port") -> a refusal (status, reason) or the
-#: credential the client was admitted on.
-Admit = Callable[[Headers, str, str], "tuple[HTTPStatus, str] | str"]
+#: admission of the client.
+Admit = Callable[[Headers, str, str], "tuple[HTTPStatus, str] | Admission"]
+#: How often the credential of every live connection is checked [s] (a revocation also checks at once).
+REVALIDATE_S: Final = 0.2
 
 
 class _Client:
     """One connection's queues, subscriptions and counters."""
 
-    def __init__(self, ws: ServerConnection, peer: str, credential: str, loop: asyncio.AbstractEventLoop,
+    def __init__(self, ws: ServerConnection, peer: str, admission: Admission, loop: asyncio.AbstractEventLoop,
                  queue_bytes: int) -> None:
         self.ws = ws
         self.peer = peer
-        self.credential = credential
+        self.admission = admission
+        self.credential = admission.credential
         self.since_s = time.time()
         self.subprotocol = str(ws.subprotocol)
         self._loop = loop
@@ -167,7 +182,8 @@ class _Client:
             queued = self._data_bytes
         return {"address": self.peer, "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self.since_s)),
                 "connected_s": round(time.time() - self.since_s, 1), "subprotocol": self.subprotocol,
-                "credential": self.credential, "subscriptions": len(self.subscriptions), "sent": self.sent,
+                "credential": self.credential, "device": self.admission.device,
+                "session": self.admission.session_id, "subscriptions": len(self.subscriptions), "sent": self.sent,
                 "dropped": self.dropped, "queued_bytes": queued}
 
 
@@ -181,7 +197,8 @@ class FoxgloveServer:
     def __init__(self, *, name: str, channels: Sequence[Channel], host: str, port: int, admit: Admit,
                  ssl_context: ssl.SSLContext | None = None, max_clients: int = MAX_CLIENTS,
                  client_timeout_s: float = CLIENT_TIMEOUT_S, queue_bytes: int = CLIENT_QUEUE_BYTES,
-                 log: Callable[[str], None] | None = None, session_id: str | None = None) -> None:
+                 log: Callable[[str], None] | None = None, session_id: str | None = None,
+                 max_connections: int = MAX_CONNECTIONS, max_per_peer: int = MAX_PER_PEER) -> None:
         self.name = name
         self.channels = {c.id: c for c in channels}
         self.host = host
@@ -190,6 +207,9 @@ class FoxgloveServer:
         self._ssl = ssl_context
         self.max_clients = max_clients
         self.client_timeout_s = client_timeout_s
+        self.max_connections = max_connections
+        self.max_per_peer = max_per_peer
+        self._guard: GuardedServer | None = None
         self._queue_bytes = queue_bytes
         self._log = log or (lambda line: print(f"npts-roll dashboard: {line}", file=sys.stderr, flush=True))
         self._session_id = session_id or str(time.time_ns())
@@ -222,7 +242,8 @@ class FoxgloveServer:
             raise OutputError(f"--foxglove-port {self._port} on {self.host}: {exc.strerror or exc}; pick another") from None
 
     def _run(self, started: Future[None]) -> None:
-        loop = asyncio.new_event_loop()
+        loop = GuardedLoop(max_connections=self.max_connections, max_per_peer=self.max_per_peer,
+                           head_deadline_s=max(OPEN_TIMEOUT_S, self.client_timeout_s), log=self._log)
         self._loop = loop
         try:
             loop.run_until_complete(self._serve(started))
@@ -243,11 +264,14 @@ class FoxgloveServer:
             started.set_exception(exc)
             return
         self._server = server
+        self._guard = self._loop.guarded if isinstance(self._loop, GuardedLoop) else None
         self._stopping = asyncio.Event()
         started.set_result(None)
         watchdog = asyncio.create_task(self._watchdog())
+        revalidator = asyncio.create_task(self._revalidate_often())
         await self._stopping.wait()
         watchdog.cancel()
+        revalidator.cancel()
         server.close()
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(server.wait_closed(), 5)
@@ -278,7 +302,9 @@ class FoxgloveServer:
             self.refused += 1
             self._log(f"refused a WebSocket from {peer}: already {len(self._clients)} clients (--max-clients)")
             return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "too many clients\n")
-        connection.npts_credential = verdict  # type: ignore[attr-defined]
+        connection.npts_admission = verdict  # type: ignore[attr-defined]
+        if self._guard is not None:
+            self._guard.admit(connection)
         return None
 
     async def _handler(self, ws: ServerConnection) -> None:
@@ -286,7 +312,11 @@ class FoxgloveServer:
         if len(self._clients) >= self.max_clients:  # two handshakes that passed at once
             await ws.close(1013, "too many clients")
             return
-        client = _Client(ws, _peer(ws), getattr(ws, "npts_credential", "?"), self._loop, self._queue_bytes)
+        admission = getattr(ws, "npts_admission", None)
+        if not isinstance(admission, Admission) or not admission.still_valid():  # revoked during the handshake
+            ws.transport.abort()
+            return
+        client = _Client(ws, _peer(ws), admission, self._loop, self._queue_bytes)
         with self._clients_lock:
             self._clients[ws] = client
         writer = asyncio.create_task(self._writer(client))
@@ -324,6 +354,30 @@ class FoxgloveServer:
         except ConnectionClosed:
             pass
 
+    def revalidate(self) -> None:
+        """Close, at once, every connection whose credential no longer holds (a rotation, a
+        revoked session, an expired one); callable from any thread."""
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(self._cut_revoked)
+
+    def _cut_revoked(self) -> None:
+        for client in list(self._clients.values()):
+            if not client.closed and not client.admission.still_valid():
+                client.closed = True
+                # abort, not close: no byte queued for it is sent after the revocation.
+                client.ws.transport.abort()
+                self._log(f"closed the WebSocket of {client.peer} ({client.credential}"
+                          + (f" of {client.admission.device!r}" if client.admission.device else "")
+                          + "): its credential was revoked or ended")
+
+    async def _revalidate_often(self) -> None:
+        """Sessions end by the clock too: check every REVALIDATE_S."""
+        while True:
+            await asyncio.sleep(REVALIDATE_S)
+            self._cut_revoked()
+
     async def _watchdog(self) -> None:
         """Close clients that have not taken a frame for the client timeout."""
         while True:
@@ -353,6 +407,8 @@ class FoxgloveServer:
                                 "(capabilities [])")
         try:
             request = json.loads(message)
+        except RecursionError:  # a paired client's deeply nested JSON: refused, no traceback
+            return self._status(client, 2, "JSON nested too deeply: a request is a flat JSON object with an 'op'")
         except ValueError:
             return self._status(client, 2, "not JSON: a request is a JSON object with an 'op'")
         if not isinstance(request, dict) or not isinstance(request.get("op"), str):

@@ -161,10 +161,15 @@ def test_trip_state_round_trip_and_gap_restart_equal_uninterrupted() -> None:
     assert b["measured_s"] == pytest.approx(30.0)
     assert b["span_s"] == pytest.approx(35.0 - 1 / FS)
     assert b["gap_s"] == pytest.approx(5.0 - 1 / FS, abs=1e-6)
-    # VDV combines as a fourth-power sum of the halves.
-    h1 = first.doses["patient_vertical"].vdv_m_s175
-    h2 = (b["axes"]["patient_vertical"]["vdv_m_s175"] ** 4 - h1**4) ** 0.25
-    assert el.combine_vdv_m_s175([h1, h2]) == pytest.approx(b["axes"]["patient_vertical"]["vdv_m_s175"])
+    # VDV combines as a fourth-power sum of the halves, each measured on a trip of its own (the
+    # second half alone, its weighting at rest from its first sample as the gap restarts it).
+    second = TripExposure(FS)
+    second.push(_pred(stamps[n // 2:], {"patient_vertical_m_s2": x[n // 2:]}, status[n // 2:]))
+    h1 = first.summary()["axes"]["patient_vertical"]["vdv_m_s175"]
+    h2 = second.summary()["axes"]["patient_vertical"]["vdv_m_s175"]
+    assert 0.5 < h2 / h1 < 2.0  # the halves have the same statistics: neither is empty
+    assert el.combine_vdv_m_s175([h1, h2]) == pytest.approx(a["axes"]["patient_vertical"]["vdv_m_s175"], rel=1e-9)
+    assert el.combine_vdv_m_s175([h1, h2]) == pytest.approx((h1**4 + h2**4) ** 0.25, rel=1e-12)
 
 
 def test_trip_below_iso_rate_says_why() -> None:

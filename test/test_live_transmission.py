@@ -124,5 +124,11 @@ def test_the_topic_names_the_pairs_the_analysis_measures() -> None:
     from npts_roll.batch.task import TRANSMISSION_PAIRS
     from npts_roll.io import topics
 
-    assert topics.TRANSMISSION_PAIRS == tuple(PAIRS) == TRANSMISSION_PAIRS
-    assert len(topics.TRANSMISSION_NAMES) == len(PAIRS) * len(topics.TRANSMISSION_KEYS)
+    # As docs/topics.md words them, written out here: the pairs in order, then per pair its figures.
+    pairs = ["floor_to_npts_vertical", "floor_to_patient_vertical", "npts_to_patient_vertical"]
+    keys = ["peak_hz", "peak_gain", "peak_phase_deg", "coherence_at_peak", "rms_ratio", "model_peak_hz",
+            "model_gain_at_peak", "reliable_fraction", "segments_averaged", "band_max_hz"]
+    assert list(topics.TRANSMISSION_PAIRS) == pairs
+    assert list(PAIRS) == pairs and list(TRANSMISSION_PAIRS) == pairs  # the offline analysis, the campaign table
+    assert list(LiveTransmission(CONFIG, ["npts", "patient"], window_segments=4, max_delay_ns=0).pairs) == pairs
+    assert list(topics.TRANSMISSION_NAMES) == [f"{pair}.{key}" for pair in pairs for key in keys]

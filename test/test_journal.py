@@ -95,7 +95,6 @@ def test_sigkill_mid_stream_leaves_a_readable_journal_with_every_committed_recor
     # SIGKILL lands at an arbitrary point, three times over the same journal. What was committed
     # (printed) is there after each kill, and the journal reads without repair.
     code = _WRITER.format(test_dir=str(Path(__file__).parent))
-    last_seen = 0
     for round_ in range(3):
         proc = subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], stdout=subprocess.PIPE, text=True)
         assert proc.stdout is not None
@@ -106,17 +105,19 @@ def test_sigkill_mid_stream_leaves_a_readable_journal_with_every_committed_recor
             if not line:
                 break
             acked = int(line)
+        # Mid-stream: the writer is still writing when the kill lands (a writer that died on its
+        # own, or stopped, would make this a test of a clean exit); the kill is what ended it.
+        assert acked >= 30 + 17 * round_, f"the writer committed only {acked} records in 60 s"
+        assert proc.poll() is None, f"the writer exited with {proc.returncode} before the kill"
         os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
-        assert acked > 0, "the writer never committed"
+        assert proc.wait(timeout=10) == -signal.SIGKILL
         with Journal(tmp_path, readonly=True) as j:
             rec = j.trip("20261219T120000.000Z")
             # The writer restarts its sequence each round: the row holds this round's latest commit.
             assert rec.exposure["seq"] >= acked
             assert len(j.progress(rec.id)) >= acked
             assert j._db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
-        last_seen = acked
-    assert last_seen > 0
+        proc.stdout.close()
 
 
 @contextlib.contextmanager

@@ -94,6 +94,36 @@ def _wait_journal(journal_dir: Path, n: int, timeout_s: float = 60.0, node: Node
     raise AssertionError(f"the journal never held {n} samples in {timeout_s:g} s (last read: {last}){output}")
 
 
+def _wait_sessions(journal_dir: Path, n: int, node: NodeProcess, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    last: object = "nothing read"
+    while time.monotonic() < deadline:
+        try:
+            last = _journal_trip(journal_dir).sessions
+            if last == n:
+                return
+        except Exception as exc:  # the journal being written: read it again
+            last = repr(exc)
+        time.sleep(0.1)
+    raise AssertionError(f"the journal never said session {n} in {timeout_s:g} s (last read: {last}); "
+                         f"the node printed:\n{node.output}")
+
+
+def _set_sync_period(harness: Harness, ns: str, period_s: float) -> None:
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+
+    pc = AsyncParameterClient(harness.node, f"{ns}/{topics.NODE_NAME}")
+    try:
+        assert pc.wait_for_services(timeout_sec=START_TIMEOUT_S), f"no parameter services in {ns}"
+        result = harness.call(pc.set_parameters([Parameter("trip.sync_period_s", value=period_s)])).results[0]
+        assert result.successful, result.reason
+    finally:  # the clients off the shared harness node (rclpy's parameter client has no destroy)
+        for name in ("get_parameter", "list_parameter", "set_parameter", "get_parameter_types", "describe_parameters",
+                     "set_parameters_atomically"):
+            harness.node.destroy_client(getattr(pc, f"_{name}_client"))
+
+
 def _run_reference(harness: Harness, journal_dir: Path, parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> Any:
     ns = f"/t_trip_ref_{next(_NAMESPACES)}"
     node = _start(ns, journal_dir)
@@ -129,9 +159,17 @@ def test_a_trip_survives_three_sigkills_with_the_totals_of_an_uninterrupted_run(
                 _wait_journal(jdir, SEGMENT, node=node)
             elif round_ == 1:  # killed mid-segment: half published, the rest sent while it is down
                 tc.c.publish(st[:SEGMENT // 2], acc[:SEGMENT // 2], gyro[:SEGMENT // 2])
-                time.sleep(0.3)
+                # Mid-segment means the journal already holds some of this segment: wait for that.
+                _wait_journal(jdir, before + 1, node=node)
             elif round_ == 2:  # killed at once after the last sample, before it can sync
+                # The stage made certain, not left to timing: this session is in the journal (its
+                # first write), then writes are put off for an hour, the whole segment is answered,
+                # and the kill lands before any write of it.
+                _wait_sessions(jdir, round_ + 1, node=node)
+                _set_sync_period(harness, ns, 3600.0)
                 tc.c.publish(st, acc, gyro)
+                harness.spin_until(lambda npts=tc.c.out.npts, last=int(st[-1]): last in npts, 60,
+                                   "the answer to the segment's last sample")
             else:  # the last segment, then the trip is ended on request
                 tc.c.publish(st, acc, gyro)
                 _wait_journal(jdir, before + SEGMENT, node=node)
@@ -160,7 +198,8 @@ def test_a_trip_survives_three_sigkills_with_the_totals_of_an_uninterrupted_run(
         counted.append(n - before)
         assert 0 <= counted[-1] <= SEGMENT
     assert counted[0] == SEGMENT and counted[3] == SEGMENT
-    assert counted[1] <= SEGMENT // 2  # at most what was published before the kill
+    assert 0 < counted[1] <= SEGMENT // 2  # some, at most what was published before the kill
+    assert counted[2] == 0  # answered, never written: a kill loses what came since the last write
 
     # The uninterrupted run over the same measured samples (each segment's counted prefix).
     parts = [(st[:k], acc[:k], gyro[:k]) for (st, acc, gyro), k in zip(segs, counted, strict=True)]

@@ -215,7 +215,12 @@ def test_a_signal_while_predictions_are_being_written_leaves_nothing(
     # Mid-run: predictions.mcap has pieces in it already, and the scratch files exist.
     while _bag_size_in_staging(out) < 2_000_000 and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.005)
-    assert proc.poll() is None, proc.communicate()
+    # The stage is checked, not assumed: a replay that has not reached its predictions by the
+    # deadline (or has finished them) would make this a test of another moment.
+    staged = _bag_size_in_staging(out)
+    assert proc.poll() is None, proc.communicate(timeout=60)
+    assert staged >= 2_000_000, f"predictions.mcap held only {staged} bytes in its staging after 120 s"
+    assert list(out.glob(".partial-*/predictions.mcap.writing")), "predictions.mcap is no longer being written"
     assert _scratch_dirs(proc.pid)
     proc.send_signal(sig)
     try:

@@ -301,7 +301,8 @@ def test_a_worker_over_its_memory_limit_is_retried_once_then_reported(recordings
     workers: set[int] = set()  # every worker process the nanny started, seen by pid
     try:
         parent = psutil.Process(proc.pid)
-        while proc.poll() is None:
+        deadline = time.monotonic() + 240  # four worker starts and deaths: a minute on a loaded machine
+        while proc.poll() is None and time.monotonic() < deadline:
             with contextlib.suppress(psutil.Error):  # a child that ended while we looked
                 workers |= {c.pid for c in parent.children(recursive=True) if "spawn_main" in " ".join(c.cmdline())}
             time.sleep(0.05)
@@ -309,7 +310,7 @@ def test_a_worker_over_its_memory_limit_is_retried_once_then_reported(recordings
     finally:
         if proc.poll() is None:
             proc.kill()
-            proc.wait()
+            proc.wait(timeout=10)
     assert proc.returncode == 1, err
     rows = {r["name"]: r for r in read_rows(out / "campaign.csv")}
     for name in ("small1", "small2"):
@@ -338,7 +339,7 @@ def test_sigterm_shuts_the_cluster_down_and_leaves_no_process(recordings: Path, 
     finally:
         if proc.poll() is None:
             proc.kill()
-            proc.wait()
+            proc.wait(timeout=10)
     assert proc.returncode == 143, err
     assert "interrupted by SIGTERM" in err and "Traceback" not in err
     _, alive = psutil.wait_procs(children, timeout=10)

@@ -84,7 +84,7 @@ def wait_until(what: str, condition: Callable[[], bool], proc: subprocess.Popen[
         if condition():
             return
         if proc.poll() is not None:
-            out, err = proc.communicate()
+            out, err = proc.communicate(timeout=30)
             raise AssertionError(f"the command ended ({proc.returncode}) before {what}:\n{out}\n{err}")
         time.sleep(0.002)
     proc.kill()

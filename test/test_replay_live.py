@@ -106,7 +106,7 @@ def _finish(sub: subprocess.Popen[str]) -> dict[str, object]:
         # Seen once on a loaded machine: the subscriber had its count out and hung in rclpy's
         # teardown. The count is what these tests check; a subscriber that never gave one fails.
         sub.kill()
-        out, err = sub.communicate()
+        out, err = sub.communicate(timeout=30)
         assert out.strip().splitlines()[-1].startswith("{"), f"the subscriber gave no count: {out!r} {err!r}"
     return json.loads(out.strip().splitlines()[-1])  # type: ignore[no-any-return]
 

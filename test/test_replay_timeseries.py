@@ -192,7 +192,7 @@ def test_an_interrupted_csv_run_leaves_no_csv_and_exits_130(tmp_path: Path) -> N
     staged = lambda: [p for p in out.glob(".partial-*/timeseries.csv") if p.stat().st_size > 100_000]  # noqa: E731
     while not staged() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.01)
-    assert proc.poll() is None, proc.communicate()  # caught while the CSV is being written
+    assert proc.poll() is None, proc.communicate(timeout=60)  # caught while the CSV is being written
     proc.send_signal(signal.SIGINT)
     try:
         _, err = proc.communicate(timeout=60)

@@ -359,4 +359,4 @@ def test_the_figure_is_waited_for_however_slow_the_machine(tmp_path: Path) -> No
                 with pytest.raises(RuntimeError, match="not drawn within"):
                     wait(limit)
         finally:
-            timer.join()
+            timer.join(timeout=10)

@@ -193,6 +193,7 @@ def test_an_interrupted_csv_run_leaves_no_csv_and_exits_130(tmp_path: Path) -> N
     while not staged() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.01)
     assert proc.poll() is None, proc.communicate(timeout=60)  # caught while the CSV is being written
+    assert staged(), "timeseries.csv never held 100 kB in its staging in 240 s"  # the stage, not assumed
     proc.send_signal(signal.SIGINT)
     try:
         _, err = proc.communicate(timeout=60)

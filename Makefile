@@ -34,13 +34,21 @@ lint: venv
 typecheck: venv
 	$(VENV)/bin/mypy npts_roll
 
+# The suite runs on TEST_WORKERS pytest-xdist workers, each in its own DDS domain (the base
+# ROS_DOMAIN_ID plus the worker's index, test/conftest.py), a test module per worker at a time
+# (--dist loadfile: a module's harness, nodes and bags are built once). Most tests wait on nodes,
+# sockets and subprocesses, so more workers than cores pays (docs/benchmarks.md); TEST_WORKERS=0
+# runs in one process.
+TEST_WORKERS ?= 4
+XDIST = -n $(TEST_WORKERS) --dist loadfile
+
 # The quick tier: everything but the tests marked slow in test/conftest.py (nodes, browsers,
 # clusters, builds), for the edit-test loop; `make test` and CI run the whole suite.
 test-quick: lint typecheck
-	ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-64} $(PY) -m pytest -q -m "not slow" --durations=10
+	ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-64} $(PY) -m pytest -q $(XDIST) -m "not slow" --durations=10
 
 test: lint typecheck node-clients
-	ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-61} $(PY) -m pytest -q --durations=40
+	ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-61} $(PY) -m pytest -q $(XDIST) --durations=40
 
 demo: venv
 	rm -rf out/demo

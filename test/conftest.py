@@ -10,13 +10,32 @@ from pathlib import Path
 import pytest
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-# A domain per test process (ROS_DOMAIN_ID must be < 102 with default ports; the CI and make pick
-# the base, the pid spreads parallel runs).
-os.environ.setdefault("ROS_DOMAIN_ID", str(30 + os.getpid() % 60))
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+
+def worker_domain_id(base: int, worker: str | None) -> int:
+    """The DDS domain of one pytest-xdist worker (``gw0``, ``gw1``, ...; None without xdist): the
+    base plus the worker's index, so workers never hear each other's nodes. ROS_DOMAIN_ID must be
+    < 102 with default ports; a replaced worker (a new index) wraps back within [base, 101]."""
+    if not 0 <= base <= 101:
+        raise pytest.UsageError(f"ROS_DOMAIN_ID {base}: must be 0 .. 101 (the tests' base domain)")
+    index = int(worker.removeprefix("gw")) if worker else 0
+    return base + index % (102 - base)
+
+
+# A domain per test process. The base: ROS_DOMAIN_ID as make or CI set it (else one from the pid,
+# so two runs on one machine rarely meet), kept in NPTS_ROLL_TEST_DOMAIN_BASE by the first process
+# (xdist's controller) so that its workers add their index to the base, not to each other's.
+# Every subprocess a test starts (nodes, players, the CLI) inherits this environment.
+os.environ.setdefault("NPTS_ROLL_TEST_DOMAIN_BASE", os.environ.get("ROS_DOMAIN_ID", str(30 + os.getpid() % 60)))
+os.environ["ROS_DOMAIN_ID"] = str(worker_domain_id(int(os.environ["NPTS_ROLL_TEST_DOMAIN_BASE"]),
+                                                   os.environ.get("PYTEST_XDIST_WORKER")))
+# Fast DDS over UDP on loopback only: a process a test kills with SIGKILL can leave a shared-memory
+# segment behind, and a stale one can stall every later participant on the machine.
+os.environ.setdefault("FASTDDS_BUILTIN_TRANSPORTS", "UDPv4")
+
 # After the environment: rclpy reads it at init.
-from ros_harness import Harness
+from ros_harness import Harness  # noqa: E402  (after the environment above)
 
 #: Test modules that start ROS nodes, browsers, clusters, builds or long replays in processes of
 #: their own: the quick tier (`make test-quick`, `pytest -m "not slow"`) leaves them out, the whole

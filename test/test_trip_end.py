@@ -60,6 +60,16 @@ class Vehicle:
     def trip(self, trip_id: str) -> Any:
         return next(t for t in self.trips() if t.id == trip_id)
 
+    def ended(self, trip_id: str, timeout_s: float = 30.0) -> bool:
+        """Whether the journal says the trip ended, within ``timeout_s``: trip/end answers once the
+        end is handed to the journal's writer thread, which commits it a moment later."""
+        deadline = time.monotonic() + timeout_s
+        while self.trip(trip_id).state != "ended":
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.05)
+        return True
+
 
 @pytest.fixture(scope="module")
 def vehicle(harness: Harness, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Vehicle]:
@@ -158,7 +168,7 @@ def test_the_button_ends_the_trip_only_for_the_dashboards_own_page_and_logs_who_
     status, body = button.post("/trip/end", {**header, "Origin": _origin(button)})
     answer = json.loads(body)
     assert status == 200 and answer["success"] is True and f"trip {trip_id} ended" in answer["message"]
-    assert vehicle.trip(trip_id).state == "ended"
+    assert vehicle.ended(trip_id)
     button.proc.wait_for(f"trip {trip_id} ended", 10.0)
     audit = [line for line in button.proc.lines if "trip end asked by 127.0.0.1" in line]
     assert len(audit) == 1 and trip_id in audit[0] and "(loopback)" in audit[0]
@@ -224,7 +234,7 @@ def test_a_tablet_taps_end_this_trip_and_reads_the_nodes_answer(vehicle: Vehicle
         assert trip_id in page.locator("#t-reset").text_content()
         assert dialogs and dialogs[0].startswith("End this trip?")
     assert not problems, problems
-    assert vehicle.trip(trip_id).state == "ended"
+    assert vehicle.ended(trip_id)
 
 
 
@@ -262,4 +272,4 @@ def test_a_paired_dashboard_ends_a_trip_only_for_a_paired_client(vehicle: Vehicl
             assert vehicle.trip(trip_id).state == "open"
             status, body = post({**origin, "Authorization": f"Bearer {token}"})
             assert status == 200 and json.loads(body)["success"] is True
-    assert vehicle.trip(trip_id).state == "ended"
+    assert vehicle.ended(trip_id)

@@ -192,7 +192,8 @@ def test_an_interrupted_csv_run_leaves_no_csv_and_exits_130(tmp_path: Path) -> N
     staged = lambda: [p for p in out.glob(".partial-*/timeseries.csv") if p.stat().st_size > 100_000]  # noqa: E731
     while not staged() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.01)
-    assert proc.poll() is None, proc.communicate()  # caught while the CSV is being written
+    assert proc.poll() is None, proc.communicate(timeout=60)  # caught while the CSV is being written
+    assert staged(), "timeseries.csv never held 100 kB in its staging in 240 s"  # the stage, not assumed
     proc.send_signal(signal.SIGINT)
     try:
         _, err = proc.communicate(timeout=60)

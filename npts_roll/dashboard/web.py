@@ -319,6 +319,8 @@ class StaticServer:
         length = request.content_length
         if length is None or not 0 <= length <= limit:
             return None if length is not None else b""
+        if length == 0:  # aiohttp's readexactly(0) raises IncompleteReadError on an ended body
+            return b""
         try:
             async with asyncio.timeout(IDLE_TIMEOUT_S):
                 return await request.content.readexactly(length)

@@ -410,6 +410,7 @@ def _write_outputs(job: _Job, spilled: SpilledInput, conditioned: _Conditioned, 
         worker.submit(out / "report.png", analysed.shown, analysed.measured,
                       title=_title(bag, name) + _not_measured_note(channels) + est_note,
                       metrics=analysed.exposure, band_limit_hz=analysed.band_limit_hz,
+                      band=(analysed.band.summary() or {}) if analysed.band is not None else None,
                       caveats=[str(c) for c in analysed.caveats],
                       history={**analysed.history.plot_data(analysed.shock_events), "measured": {
                           k: channels.measures(k) for k in ("floor_vertical", "patient_vertical")}})

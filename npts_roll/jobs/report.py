@@ -7,7 +7,9 @@ numbers are not, and a script can read them back (:func:`read_caveats`).
 
 Three panels as in the paper (NPTS vertical, NPTS roll, patient vertical), a fourth with the
 floor (input) vertical PSD the predictions come from, and a box with the ISO 2631-1 metrics and
-health zone of the patient. Above the usable band limit (``band_limit_hz``: 0.4 fs below 200 Hz,
+health zone of the patient, each patient vertical figure with the band the unknown mattress
+leaves (summary.json ``patient_band``, in brackets; also in the :data:`BAND_KEY` text chunk,
+:func:`read_band`). Above the usable band limit (``band_limit_hz``: 0.4 fs below 200 Hz,
 see :mod:`npts_roll.analysis.iso2631`) the frequency axis is shaded: the metrics do not cover it and a
 real IMU's anti-alias filter is already rolling off there.
 
@@ -66,26 +68,58 @@ _SPACER = 0.02
 HISTORY_NUMBERED = 12
 #: Rows of the metrics box: (axis key, label).
 METRIC_ROWS = (("patient_vertical", "patient vertical"), ("patient_lateral", "patient lateral"))
+#: PNG text chunk holding the patient band the figure shows (JSON object, :func:`band_metadata`).
+BAND_KEY = "npts_roll.patient_band"
+#: The figures of the metrics box that carry the band (summary.json ``patient_band.patient_vertical``).
+BAND_SHOWN = (("a_w", "a_w_rms_m_s2"), ("VDV", "vdv_m_s175"), ("MTVV", "mtvv_exp_m_s2"))
 
 
-def metrics_text(metrics: Mapping[str, Mapping[str, Any] | None], band_limit_hz: float | None) -> str:
-    """The ISO 2631-1 box: a_w, VDV, MTVV and health zone per axis, and the band they cover."""
+def _range(lo_hi: Sequence[float]) -> str:
+    return f"[{lo_hi[0]:.3g}-{lo_hi[1]:.3g}]"
+
+
+def _band_row(band: Mapping[str, Any] | None, key: str) -> Mapping[str, Any] | None:
+    """The band of one axis of summary.json's ``patient_band`` (only the patient's vertical axis has one)."""
+    if not band:
+        return None
+    row = band.get(key)
+    return row if isinstance(row, Mapping) else None
+
+
+def metrics_text(metrics: Mapping[str, Mapping[str, Any] | None], band_limit_hz: float | None,
+                 band: Mapping[str, Any] | None = None) -> str:
+    """The ISO 2631-1 box: a_w, VDV, MTVV and health zone per axis, and the band they cover.
+
+    ``band`` (summary.json's ``patient_band``) puts the range the unknown mattress leaves in
+    brackets beside each patient vertical figure, and the zone the band says ("between caution
+    and above" where it straddles) beside the zone; an empty mapping says the record has none
+    (too short for a verdict); None (a fit's report) leaves the band out.
+    """
     lines = ["ISO 2631-1 (indicators, adult-derived)"]
     for key, label in METRIC_ROWS:
         m = metrics.get(key)
         if not m:
             lines.append(f"{label}: not evaluated")
             continue
-        lines.append(
-            f"{label} ({m['weighting']}): a_w {m['a_w_rms_m_s2']:.3g} m/s², VDV {m['vdv_m_s175']:.3g} m/s¹·⁷⁵, "
-            f"MTVV {m['mtvv_exp_m_s2']:.3g} m/s², zone {str(m['health_zone']).replace('_', ' ')}"
-            + (" (provisional)" if m.get("provisional") else "")
-        )
+        b = _band_row(band, key)
+        figures = ", ".join(
+            f"{name} {m[field]:.3g}{' ' + _range(b[field]) if b is not None else ''} {unit}"
+            for (name, field), unit in zip(BAND_SHOWN, ("m/s²", "m/s¹·⁷⁵", "m/s²"), strict=True))
+        zone = f"zone {str(m['health_zone']).replace('_', ' ')}" + (" (provisional)" if m.get("provisional") else "")
+        if b is None:
+            lines.append(f"{label} ({m['weighting']}): {figures}, {zone}")
+        else:  # the band makes the line long: the zones on their own line
+            lines.append(f"{label} ({m['weighting']}): {figures},")
+            lines.append(f"  {zone} [band: {str(b['health_zone']).replace('_', ' ')}]")
     if band_limit_hz is None:
         lines.append("band: not evaluated")
     else:
         full = band_limit_hz >= FULL_BAND_LIMIT_HZ
         lines.append(f"band 0.5-{band_limit_hz:.3g} Hz" + ("" if full else " (band-limited: less than 0.5-80 Hz)"))
+    if band and _band_row(band, "patient_vertical") is not None:
+        lines.append("[...]: the patient's band over the mattress prior " + _prior_text(band.get("prior", {})))
+    elif band is not None:  # asked for, and none: the record is too short for a verdict
+        lines.append("patient band: none (record too short for a verdict)")
     return "\n".join(lines)
 
 
@@ -99,6 +133,33 @@ class ReportOptions(TypedDict, total=False):
     band_limit_hz: float | None
     caveats: Sequence[str] | None
     history: Mapping[str, Any] | None
+    band: Mapping[str, Any] | None
+
+
+def _prior_text(prior: Mapping[str, Any]) -> str:
+    """The prior box in a few words: ``k ×/÷ 2, c ×/÷ 2, m 0.5-5 kg`` (``m as given`` with a weight)."""
+    parts = []
+    for name, rel in (("k", "k_rel"), ("c", "c_rel")):
+        if rel in prior:
+            parts.append(f"{name} ×/÷ {float(prior[rel]):g}")
+    mass = prior.get("mass_kg")
+    if mass == "given":
+        parts.append("m as given")
+    elif isinstance(mass, Sequence) and len(mass) == 2:
+        parts.append(f"m {float(mass[0]):g}-{float(mass[1]):g} kg")
+    return ", ".join(parts) or "(as configured)"
+
+
+def band_metadata(band: Mapping[str, Any] | None) -> dict[str, Any]:
+    """What :data:`BAND_KEY` holds: the band of each patient vertical figure and its zone, and the prior.
+
+    ``{"patient_vertical": None}`` when the record has no band (too short for a verdict).
+    :func:`plot_report` adds ``box``: the lines of the ISO 2631-1 box as drawn."""
+    row = _band_row(band, "patient_vertical")
+    if not band or row is None:
+        return {"patient_vertical": None}
+    return {"patient_vertical": dict(row), "prior": band.get("prior"),
+            "method": band.get("method"), "points": band.get("points")}
 
 
 def plot_report(
@@ -119,6 +180,10 @@ def plot_report(
     out = Path(path)
     # PNG tEXt chunks (matplotlib's print_png metadata, PNG spec 11.3.4): the caveats travel with the image.
     metadata = {"Title": title or "npts_roll report", CAVEATS_KEY: json.dumps(list(caveats or []))}
+    metrics = options.get("metrics")
+    if metrics is not None:  # the band the figure prints beside the patient's figures, and the box as drawn
+        metadata[BAND_KEY] = json.dumps({**band_metadata(options.get("band")), "box": metrics_text(
+            metrics, options.get("band_limit_hz"), options.get("band")).splitlines()}, ensure_ascii=True)
     if history is not None:
         metadata[HISTORY_KEY] = json.dumps({
             "panels": [label for _, label in HISTORY_PANELS], "bin_s": history["bin_s"],
@@ -132,6 +197,12 @@ def read_caveats(path: str | Path) -> list[str] | None:
     """The caveats a report PNG carries (:data:`CAVEATS_KEY`), None for a PNG without them."""
     text = read_png_text(path, CAVEATS_KEY)
     return None if text is None else [str(line) for line in json.loads(text)]
+
+
+def read_band(path: str | Path) -> dict[str, Any] | None:
+    """The patient band a report PNG prints (:data:`BAND_KEY`), None for a PNG without the key."""
+    text = read_png_text(path, BAND_KEY)
+    return None if text is None else dict(json.loads(text))
 
 
 def read_history(path: str | Path) -> dict[str, Any] | None:
@@ -172,6 +243,7 @@ def report_figure(
     band_limit_hz: float | None = None,
     caveats: Sequence[str] | None = None,
     history: Mapping[str, Any] | None = None,
+    band: Mapping[str, Any] | None = None,
 ) -> Any:
     """The matplotlib Figure :func:`plot_report` draws (Agg, no pyplot state): PSD panels (the floor's
     too when given), measured spectra overlaid, a 'before' prediction for fits.
@@ -179,7 +251,8 @@ def report_figure(
     ``history`` (:meth:`npts_roll.jobs.timeseries.ReplayTimeSeries.plot_data`) adds the time-history
     panels below the spectra.
 
-    ``metrics`` (summary.json's ``iso2631``) adds the ISO 2631-1 box; ``band_limit_hz`` shades the
+    ``metrics`` (summary.json's ``iso2631``) adds the ISO 2631-1 box, ``band`` (its ``patient_band``)
+    the patient's band in it; ``band_limit_hz`` shades the
     frequencies above it. The axis ends at ``fmax_hz`` or at Nyquist, whichever is lower; for a
     band-limited record (a slow IMU) at Nyquist (up to 100 Hz), so the shaded band shows.
     """
@@ -252,7 +325,7 @@ def report_figure(
     head.draw(fig)
     bottom = (1.1 + 0.45) / height_in if box else 0.45 / height_in
     if metrics is not None:
-        fig.text(0.02, 0.01, metrics_text(metrics, band_limit_hz), fontsize=8, family="monospace", va="bottom")
+        fig.text(0.02, 0.01, metrics_text(metrics, band_limit_hz, band), fontsize=8, family="monospace", va="bottom")
     if history is None:
         fig.subplots_adjust(left=0.12, right=0.97, top=1.0 - head.top_in / height_in, bottom=bottom, hspace=0.35)
     else:

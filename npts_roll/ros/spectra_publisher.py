@@ -89,6 +89,7 @@ class SpectraPublisher:
         rows = self.take()
         if rows is not None:
             self._taken.append((rows, self._settings))
+        self._monitor_stamp_ns: int | None = None
         # The patient band (analysis.patient_band) restarts with the model; made once the rate is known.
         self._settings = settings
         self.band: PatientBand | None = None
@@ -136,6 +137,9 @@ class SpectraPublisher:
             self.monitor.push(pred)
         except NptsRollError as exc:
             self._monitor_failed(exc)
+        # The metrics cover the rows the monitor was handed, not the rows the IMU thread answered
+        # since: their stamp is the last of these.
+        self._monitor_stamp_ns = int(pred.stamp_ns[-1])
         self._push_band(pred)
 
     def _push_band(self, pred: Predictions) -> None:
@@ -160,7 +164,8 @@ class SpectraPublisher:
         return [*v["a_w_rms_m_s2"], *v["vdv_m_s175"], float(codes.index(zones[0])), float(codes.index(zones[-1]))]
 
     def publish(self, last_stamp_ns: int) -> None:
-        """The spectra, then the metrics stamped ``last_stamp_ns`` (the last answered sample)."""
+        """The spectra, then the metrics stamped with the last sample they cover (``last_stamp_ns``,
+        the last answered sample, before any row reached the monitor)."""
         self.flush()
         if self.monitor is None:
             return
@@ -186,7 +191,7 @@ class SpectraPublisher:
         values += [peaks.get(key, math.nan) for key in topics.PSD_TOPICS]
         values += self._band_values()
         msg = self.metrics_msg
-        msg.header.stamp = time_msg(last_stamp_ns)
+        msg.header.stamp = time_msg(last_stamp_ns if self._monitor_stamp_ns is None else self._monitor_stamp_ns)
         msg.position = values
         self.metrics_pub.publish(msg)
 

@@ -87,7 +87,9 @@ def test_the_page_draws_the_live_node(live: Live, tmp_path: Path) -> None:
                        return d && d.stripSpan_s >= 15 && d.points.strip > 400 && d.points.psd > 100
                          && d.metrics && d.metrics.vertical
                          && d.metrics.vertical.a_w_rms_m_s2 > 0 && d.status && d.status.level !== null
-                         && d.status.alerts.length > 0 && d.trip && d.trip.a8_m_s2 > 0 && d.psdRange; }""",
+                         && d.status.alerts.length > 0 && d.trip && d.trip.a8_m_s2 > 0 && d.psdRange
+                         && d.metrics.band && d.metrics.band.a_w_rms_m_s2
+                         && d.metrics.band.a_w_rms_m_s2[0] > 0; }""",
             timeout=120_000, polling=500)
         time.sleep(2.0)  # a few more redraws, then look
         # The page's state and its text in one evaluate (the page's JS cannot run in between): read
@@ -96,7 +98,7 @@ def test_the_page_draws_the_live_node(live: Live, tmp_path: Path) -> None:
             """(sels) => ({state: JSON.parse(JSON.stringify(window.__dashboard)),
                            text: Object.fromEntries(sels.map(s => [s, document.querySelector(s).innerText]))})""",
             ["#m-a_w", "#m-vdv", "#m-mtvv", "#m-crest", "#m-running_rms", "#s-input", "#level", "#m-zone", "#banner",
-             "#psd-peaks", "#t-a8", "#t-id", "#vehicle"])
+             "#psd-peaks", "#t-a8", "#t-id", "#vehicle", "#m-a_w-band"])
         state: dict[str, Any] = seen["state"]
         text: dict[str, str] = seen["text"]
         units = page.eval_on_selector_all(".tile .unit", "els => els.map(e => e.textContent)")
@@ -130,6 +132,13 @@ def test_the_page_draws_the_live_node(live: Live, tmp_path: Path) -> None:
         assert float(text[sel]) > 0, (sel, text[sel])
     assert float(text["#m-a_w"]) == pytest.approx(state["metrics"]["vertical"]["a_w_rms_m_s2"], rel=1e-2)
     assert {"m/s²", "m/s¹·⁷⁵", "Hz", "s"} <= set(units), units
+    # The band the unknown mattress leaves, beside the value and not in its unit: the page's text
+    # is the band of the metrics it shows (to its 3 digits), and holds the value itself.
+    low, high = state["metrics"]["band"]["a_w_rms_m_s2"]
+    band = re.fullmatch(r"band ([0-9.]+)–([0-9.]+)", text["#m-a_w-band"])
+    assert band is not None, text["#m-a_w-band"]
+    assert (float(band[1]), float(band[2])) == pytest.approx((low, high), rel=5e-3)
+    assert low <= state["metrics"]["vertical"]["a_w_rms_m_s2"] <= high
     assert float(text["#s-input"]) > 0
     # A live run shorter than 227 s has no verdict yet (ISO 2631-1 clause 5.5): too_short.
     assert re.sub(r" \(provisional\)$", "", text["#m-zone"]) in ("below", "caution", "above", "too short")

@@ -30,7 +30,7 @@ from typing import Any
 from ..core.errors import NptsRollError, ParameterError
 from ..dashboard.access import url_host
 from ..dashboard.foxglove_server import CLIENT_TIMEOUT_S, MAX_CLIENTS
-from ..dashboard.server import Dashboard, EndTrip, Link, check_trip_end_allowed, is_loopback
+from ..dashboard.server import Dashboard, EndTrip, Link, SetWeight, check_trip_end_allowed, is_loopback
 from ..dashboard.views import Thresholds
 
 
@@ -110,6 +110,9 @@ def add_dashboard_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--allow-trip-end", action="store_true",
                         help="the page gets an 'End this trip' button (the node's trip/end service); on loopback, "
                         "or paired over TLS, never with --insecure; each use is logged with who asked")
+    parser.add_argument("--allow-patient-weight", action="store_true",
+                        help="the trip card gets a 'Patient weight' form (the node's patient.mass_kg); the same "
+                        "conditions and log as --allow-trip-end")
     parser.add_argument("--nice", type=int, default=10, metavar="N",
                         help="lower this process's scheduling priority by N (default 10; 0 keeps it), so that on "
                         "the node's machine the node gets the CPU first")
@@ -180,6 +183,8 @@ def run_dashboard(args: argparse.Namespace) -> int:
         raise ParameterError(str(exc)) from None
     if args.allow_trip_end:
         check_trip_end_allowed(link)  # before the warning and before any DDS participant is made
+    if args.allow_patient_weight:
+        check_trip_end_allowed(link, "--allow-patient-weight")
     if link.insecure:
         _say(f"WARNING: --insecure: serving on {args.host} without TLS and without pairing: anyone who can reach it "
              "reads the patient's data")
@@ -187,7 +192,8 @@ def run_dashboard(args: argparse.Namespace) -> int:
         _lower_priority(args.nice)
     with contextlib.ExitStack() as stack:
         end_trip: EndTrip | None = None
-        if args.allow_trip_end:
+        set_weight: SetWeight | None = None
+        if args.allow_trip_end or args.allow_patient_weight:
             from ..ros.trip_client import TripEnder
 
             ender = stack.enter_context(TripEnder(args.namespace, ros_args=args.ros_args))
@@ -196,10 +202,16 @@ def run_dashboard(args: argparse.Namespace) -> int:
                 answer = ender.end()
                 return answer.success, answer.message
 
-            end_trip = ask_node
+            def give_weight(kg: float) -> tuple[bool, str]:
+                answer = ender.give_weight(kg)
+                return answer.success, answer.message
+
+            end_trip = ask_node if args.allow_trip_end else None
+            set_weight = give_weight if args.allow_patient_weight else None
 
         dashboard = Dashboard(namespace=args.namespace, host=args.host, port=args.port,
-                              foxglove_port=args.foxglove_port, thresholds=thresholds, link=link, end_trip=end_trip)
+                              foxglove_port=args.foxglove_port, thresholds=thresholds, link=link, end_trip=end_trip,
+                              set_weight=set_weight)
         return _serve(args, dashboard, link, token, hosts)
 
 

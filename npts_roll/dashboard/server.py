@@ -35,6 +35,7 @@ from http import HTTPStatus
 from types import TracebackType
 from typing import Any, Final
 
+from ..core import patient
 from ..core.errors import NptsRollError, OutputError, ParameterError
 from ..io import topics
 from .access import Admitted, Gate, loggable
@@ -52,16 +53,47 @@ TRIP_END_ACTION: Final = "end-trip"
 #: with a resubmit, or a client in a loop ends one trip, not the next patient's too.
 TRIP_END_MIN_INTERVAL_S: Final = 5.0
 
+#: The trip card's "Patient weight" form: its path and action name. Its body is JSON,
+#: ``{"mass_kg": 1.9}``.
+PATIENT_WEIGHT_PATH: Final = "/trip/patient-weight"
+PATIENT_WEIGHT_ACTION: Final = "patient-weight"
+#: At most one weight set per this many seconds [s]: each is a model restart and a segment of the
+#: trip's record, so a client in a loop must not cut the trip into slivers. A refused weight
+#: (the page's check, the dashboard's or the node's) does not count.
+PATIENT_WEIGHT_MIN_INTERVAL_S: Final = 5.0
+
 #: Ends the node's trip: () -> (whether a trip was ended, the node's answer); raises
 #: NptsRollError when no node answers.
 EndTrip = Callable[[], tuple[bool, str]]
+#: Sets the node's ``patient.mass_kg``: kg -> (whether the node took it, its answer or refusal);
+#: raises NptsRollError when no node answers.
+SetWeight = Callable[[float], tuple[bool, str]]
 
 
-def check_trip_end_allowed(link: Link) -> None:
-    """ParameterError when the page's trip-end button would be open to the whole network."""
+def check_trip_end_allowed(link: Link, option: str = "--allow-trip-end") -> None:
+    """ParameterError when the page's trip-end button (or weight form) would be open to the whole network."""
     if link.insecure:
-        raise ParameterError("--allow-trip-end with --insecure would let anyone on the network end the patient's "
-                             "trip: serve with TLS and pairing to allow it")
+        what = "end the patient's trip" if option == "--allow-trip-end" else "change the patient's weight"
+        raise ParameterError(f"{option} with --insecure would let anyone on the network {what}: serve with TLS "
+                             "and pairing to allow it")
+
+
+def parse_weight(body: bytes) -> float:
+    """The weight [kg] of a ``POST /trip/patient-weight`` body (``{"mass_kg": KG}``), checked by
+    :func:`npts_roll.core.patient.check` (the node's own validator) and given (not 0);
+    ParameterError with what was wrong otherwise."""
+    try:
+        document = json.loads(body.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError):
+        raise ParameterError('the body must be JSON: {"mass_kg": KG}') from None
+    if not isinstance(document, dict) or "mass_kg" not in document:
+        raise ParameterError('the body must be JSON: {"mass_kg": KG}')
+    value = document["mass_kg"]
+    kg = patient.check(value)  # a string, a bool, NaN, Infinity, out of range: ParameterError
+    if kg is None:
+        raise ParameterError(f"{patient.PARAM} must be within [{patient.MIN_KG:g}, {patient.MAX_KG:g}] kg, got 0 "
+                             "(0 is 'not given', which the form does not set)")
+    return kg
 
 
 def is_loopback(host: str) -> bool:
@@ -130,6 +162,7 @@ class Dashboard:
         link: Link | None = None,
         log: Callable[[str], None] = _stderr,
         end_trip: EndTrip | None = None,
+        set_weight: SetWeight | None = None,
     ) -> None:
         self.namespace = namespace
         self.host = host
@@ -140,9 +173,14 @@ class Dashboard:
                                  "and pairing), or insecure=True")
         if end_trip is not None:
             check_trip_end_allowed(self.link)
+        if set_weight is not None:
+            check_trip_end_allowed(self.link, "--allow-patient-weight")
         self._end_trip = end_trip
         self._end_lock = threading.Lock()
         self._last_end_mono = -math.inf
+        self._set_weight = set_weight
+        self._weight_lock = threading.Lock()
+        self._last_weight_mono = -math.inf
         self.state = DashboardState(namespace, thresholds)
         self._lock = threading.Lock()  # on_message and on_tick may come from different threads
         self._log = log
@@ -174,8 +212,7 @@ class Dashboard:
                                     diagnostics=self.diagnostics, ca_pem=self.link.ca_pem,
                                     ca_fingerprint=self.link.ca_fingerprint_sha256,
                                     session_ttl_s=self.link.session_ttl_s,
-                                    actions={TRIP_END_PATH: (TRIP_END_ACTION, self._end_trip_action)}
-                                    if end_trip is not None else None,
+                                    actions=self._actions(),
                                     log=log)
         self._started_s = time.time()
         self._running = False
@@ -249,9 +286,59 @@ class Dashboard:
                          "type": topics.TRIP_END_TYPE, "button": self._end_trip is not None,
                          "path": TRIP_END_PATH, "header": {ACTION_HEADER: TRIP_END_ACTION},
                          "command": "npts-roll end-trip" + (f" --namespace {self.namespace}" if self.namespace else "")},
+            # The trip card's weight form when started with --allow-patient-weight, else the command.
+            "patient_weight": {"form": self._set_weight is not None, "path": PATIENT_WEIGHT_PATH,
+                               "header": {ACTION_HEADER: PATIENT_WEIGHT_ACTION}, "parameter": patient.PARAM,
+                               "min_kg": patient.MIN_KG, "max_kg": patient.MAX_KG,
+                               "command": "npts-roll start-trip --same-trip --patient-kg KG"
+                               + (f" --namespace {self.namespace}" if self.namespace else "")},
         }
 
-    def _end_trip_action(self, peer: str, credential: str) -> tuple[HTTPStatus, dict[str, Any]]:
+    def _actions(self) -> dict[str, tuple[str, Any]]:
+        actions: dict[str, tuple[str, Any]] = {}
+        if self._end_trip is not None:
+            actions[TRIP_END_PATH] = (TRIP_END_ACTION, self._end_trip_action)
+        if self._set_weight is not None:
+            actions[PATIENT_WEIGHT_PATH] = (PATIENT_WEIGHT_ACTION, self._weight_action)
+        return actions
+
+    def _weight_action(self, peer: str, credential: str, body: bytes) -> tuple[HTTPStatus, dict[str, Any]]:
+        """``POST /trip/patient-weight`` from the page: the weight checked here, then by the node
+        (whose refusal is the answer); one at a time, at most one set per
+        :data:`PATIENT_WEIGHT_MIN_INTERVAL_S`; each request logged with who asked and what came of it."""
+        assert self._set_weight is not None
+        who = f"patient weight asked by {peer} ({credential})"
+        try:
+            kg = parse_weight(body)
+        except ParameterError as exc:
+            self._log(f"{who}: refused: {exc}")
+            return HTTPStatus.BAD_REQUEST, {"success": False, "message": str(exc)}
+        if not self._weight_lock.acquire(blocking=False):
+            self._log(f"{who}: {kg:g} kg held back, another is being set")
+            return HTTPStatus.CONFLICT, {"success": False, "message": "a weight is already being set"}
+        try:
+            wait_s = self._last_weight_mono + PATIENT_WEIGHT_MIN_INTERVAL_S - time.monotonic()
+            if wait_s > 0:
+                self._log(f"{who}: {kg:g} kg held back, one was set {PATIENT_WEIGHT_MIN_INTERVAL_S - wait_s:.1f} s ago")
+                return HTTPStatus.TOO_MANY_REQUESTS, {
+                    "success": False, "message": f"a weight was set less than {PATIENT_WEIGHT_MIN_INTERVAL_S:g} s "
+                                                 f"ago: wait {math.ceil(wait_s):.0f} s"}
+            try:
+                taken, message = self._set_weight(kg)
+            except NptsRollError as exc:
+                self._log(f"{who}: {kg:g} kg not set: {exc}")
+                return HTTPStatus.SERVICE_UNAVAILABLE, {"success": False, "message": str(exc)}
+            if taken:
+                self._last_weight_mono = time.monotonic()
+                self._log(f"{who}: {message}, set")
+                return HTTPStatus.OK, {"success": True, "mass_kg": kg, "message": message}
+            self._log(f"{who}: {kg:g} kg refused by the node: {message}")
+            return HTTPStatus.UNPROCESSABLE_ENTITY, {"success": False, "mass_kg": kg,
+                                                     "message": f"the node refused {kg:g} kg: {message}"}
+        finally:
+            self._weight_lock.release()
+
+    def _end_trip_action(self, peer: str, credential: str, body: bytes) -> tuple[HTTPStatus, dict[str, Any]]:
         """``POST /trip/end`` from the page: one at a time, at most one per
         :data:`TRIP_END_MIN_INTERVAL_S`, each logged with who asked and what the node answered."""
         assert self._end_trip is not None

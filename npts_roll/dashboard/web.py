@@ -15,10 +15,12 @@ of its own answers every request (aiohttp's server), behind the accept loop of
 :mod:`npts_roll.dashboard.listener`: connections are capped in number, in all and per peer, from
 their accept on (in their TLS handshake too), with one deadline for handshake and request head.
 
-Actions (``POST`` to a path of ``actions``, today only ``/trip/end`` when the dashboard was started
-with ``--allow-trip-end``) pass the same two checks and, besides, must carry the header
-``X-Npts-Roll-Action`` naming the action: a page of another site cannot send that header without
-a CORS preflight, which this server never grants, and an HTML form cannot send it at all.
+Actions (``POST`` to a path of ``actions``: ``/trip/end`` when the dashboard was started with
+``--allow-trip-end``, ``/trip/patient-weight`` with ``--allow-patient-weight``) pass the same two
+checks and, besides, must carry the header ``X-Npts-Roll-Action`` naming the action: a page of
+another site cannot send that header without a CORS preflight, which this server never grants,
+and an HTML form cannot send it at all. An action's body is at most :data:`MAX_ACTION_BODY` bytes
+(413 beyond, before a byte of it is read) and reaches the action only after those checks.
 """
 
 from __future__ import annotations
@@ -57,9 +59,11 @@ MAX_PAIR_BODY: Final = 1024
 DEVICE_HEADER: Final = "X-Npts-Roll-Device"
 #: The header an action's request must carry, with the action's name as its value.
 ACTION_HEADER: Final = "X-Npts-Roll-Action"
+#: Largest body of an action's request [bytes] (a weight is a few bytes of JSON).
+MAX_ACTION_BODY: Final = 1024
 
-#: An action: (peer, credential) -> (HTTP status, JSON answer). It logs what it did itself.
-Action = Callable[[str, str], tuple[HTTPStatus, Mapping[str, Any]]]
+#: An action: (peer, credential, body) -> (HTTP status, JSON answer). It logs what it did itself.
+Action = Callable[[str, str, bytes], tuple[HTTPStatus, Mapping[str, Any]]]
 
 CONTENT_TYPES: Final[Mapping[str, str]] = {
     ".html": "text/html; charset=utf-8",
@@ -367,13 +371,23 @@ class StaticServer:
         if refusal is None and (request.headers.get(ACTION_HEADER) or "").strip().lower() != name:
             refusal = gate.refuse(peer, what, Refusal(
                 HTTPStatus.FORBIDDEN, f"{what} must carry the header {ACTION_HEADER}: {name}"))
-        if refusal is None and await self._body(request, MAX_PAIR_BODY) is None:
-            refusal = Refusal(HTTPStatus.BAD_REQUEST, f"{what} takes no body")
+        body: bytes | None = None
+        if refusal is None:
+            length = request.content_length
+            if length is not None and length > MAX_ACTION_BODY:  # refused on its header, never read
+                refusal = gate.refuse(peer, what, Refusal(
+                    HTTPStatus.REQUEST_ENTITY_TOO_LARGE, f"{what}: a body of at most {MAX_ACTION_BODY} bytes"))
+            else:
+                body = await self._body(request, MAX_ACTION_BODY)
+                if body is None:
+                    refusal = Refusal(HTTPStatus.BAD_REQUEST, f"{what}: the body did not arrive within "
+                                                              f"{IDLE_TIMEOUT_S:g} s")
         if refusal is not None:
             return self._refuse(refusal)
-        assert isinstance(verdict, Admitted)
+        assert isinstance(verdict, Admitted) and body is not None
         # An action may wait on the node (a ROS service call): off the loop that answers the others.
-        status, answer = await asyncio.get_running_loop().run_in_executor(None, action, peer, verdict.credential)
+        status, answer = await asyncio.get_running_loop().run_in_executor(None, action, peer, verdict.credential,
+                                                                          body)
         return web.Response(status=int(status), body=json.dumps(answer).encode(),
                             headers={"Content-Type": "application/json", "Cache-Control": "no-store",
                                      "X-Content-Type-Options": "nosniff"})

@@ -244,6 +244,7 @@ function onTrip(t) {
     ` · ${t.sessions ?? "–"} session${t.sessions === 1 ? "" : "s"} of the node` +
     (t.start_utc ? ` · started ${t.start_utc}` : "");
   showTripEnd(t);
+  showWeight(t);
   const banner = $("trip-banner");
   banner.hidden = !t.not_recorded;
   banner.className = "banner" + (t.journal === "failing" ? " alert" : "");
@@ -281,6 +282,54 @@ async function endTrip() {
     tripEndAnswer = `Not ended: ${e}`;
   }
   $("t-reset").textContent = tripEndAnswer;
+}
+
+// The patient's weight in force (trip/current) and the form that sets it (--allow-patient-weight).
+function showWeight(t) {
+  const kg = t.mass_kg, given = t.weight_given;
+  const known = typeof kg === "number" && Number.isFinite(kg);
+  $("t-weight").textContent = !known ? "–" : given === 1 ? `${kg.toFixed(2)} kg` : "not given";
+  const segments = t.weight_segments;
+  $("t-weight-detail").textContent = !known ? "" : (given === 1 ? "" : `numbers for model.m_kg = ${kg.toFixed(2)} kg`) +
+    (typeof segments === "number" && segments > 1 ? ` · ${segments} weights in this trip` : "");
+  const w = (config && config.patient_weight) || { form: false };
+  $("w-form").hidden = !w.form;
+  $("w-how").textContent = w.form ? `Applied from the next sample as a model restart; a weight given mid-trip starts a new segment of its record.`
+    : `To give the patient's weight, on the vehicle's computer: ${w.command || "npts-roll start-trip --same-trip --patient-kg KG"}` +
+      " (the dashboard was started without --allow-patient-weight).";
+}
+
+// The page's own check (the dashboard and the node check again): a number within the node's range.
+function weightOf(text) {
+  const w = (config && config.patient_weight) || {};
+  const lo = w.min_kg ?? 0.3, hi = w.max_kg ?? 10;
+  const t = String(text).trim().replace(",", ".");
+  if (!/^[0-9]+(\.[0-9]*)?$|^\.[0-9]+$/.test(t)) return { error: `not a weight in kg: "${t}"` };
+  const kg = Number(t);
+  if (!(Number.isFinite(kg) && kg >= lo && kg <= hi)) return { error: `a weight is ${lo}–${hi} kg, got ${t}` };
+  return { kg };
+}
+
+async function setWeight(event) {
+  event.preventDefault();
+  const w = config && config.patient_weight;
+  if (!w || !w.form) return;
+  const answerEl = $("w-answer"), button = $("w-set");
+  const checked = weightOf($("w-kg").value);
+  if (checked.error) { answerEl.textContent = `Not set: ${checked.error}`; return; }
+  button.disabled = true;
+  try {
+    const response = await fetch(w.path, { method: "POST", cache: "no-store", body: JSON.stringify({ mass_kg: checked.kg }),
+                                           headers: { ...w.header, "Content-Type": "application/json" } });
+    const text = await response.text();
+    let answer;
+    try { answer = JSON.parse(text); } catch (e) { answer = { message: text.trim() }; }
+    answerEl.textContent = (response.ok && answer.success ? "Set: " : "Not set: ") + (answer.message || response.status);
+  } catch (e) {
+    answerEl.textContent = `Not set: ${e}`;
+  } finally {
+    button.disabled = false;
+  }
 }
 
 // The vehicle is the namespace's last name (/fleet/ambulance_1 -> ambulance_1); the root says so.
@@ -586,6 +635,7 @@ function setPill(text, cls) {
 async function start() {
   $("pair-form").addEventListener("submit", pairWithToken);
   $("t-end").addEventListener("click", endTrip);
+  $("w-form").addEventListener("submit", setWeight);
   makeCharts();
   onMetrics({ vertical: {}, lateral: {} });
   checkLive();

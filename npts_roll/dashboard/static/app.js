@@ -285,7 +285,9 @@ async function endTrip() {
 }
 
 // The patient's weight in force (trip/current) and the form that sets it (--allow-patient-weight).
+let weightTrip = null;
 function showWeight(t) {
+  if (t.trip_id !== weightTrip) { $("w-answer").textContent = ""; weightTrip = t.trip_id; }  // the next patient's trip
   const kg = t.mass_kg, given = t.weight_given;
   const known = typeof kg === "number" && Number.isFinite(kg);
   $("t-weight").textContent = !known ? "–" : given === 1 ? `${kg.toFixed(2)} kg` : "not given";

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from .sweep import Design
+from .table import csv_cell
 from .task import OK
 
 if TYPE_CHECKING:
@@ -127,19 +128,9 @@ def write_design_csv(path: Path, table: Sequence[Mapping[str, Any]], params: Seq
         writer = csv.DictWriter(fh, fieldnames=names, restval="", extrasaction="ignore")
         writer.writeheader()
         for row in table:
-            writer.writerow({k: _cell(v) for k, v in row.items()})
+            writer.writerow({k: csv_cell(v) for k, v in row.items()})
     os.replace(tmp, path)
     return path
-
-
-def _cell(value: Any) -> Any:
-    if value is None:
-        return ""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, float):
-        return repr(value)
-    return value
 
 
 #: Exposure panels: (design.csv column, axis label).

@@ -94,7 +94,8 @@ def check_labels(labels: Iterable[str], *, fit_free: Sequence[str] | None = None
         raise InputDataError(f"manifest column {taken[0]} is a column of campaign.csv itself; rename the label")
 
 
-def _cell(value: Any) -> Any:
+def csv_cell(value: Any) -> Any:
+    """A value as campaign.csv and design.csv write it: empty for None, true/false, floats in full."""
     if value is None:
         return ""
     if isinstance(value, bool):
@@ -120,8 +121,8 @@ def write_campaign_csv(path: Path, rows: Sequence[Mapping[str, Any]], *, fit_fre
         writer = csv.DictWriter(fh, fieldnames=names, restval="", extrasaction="ignore")
         writer.writeheader()
         for row in rows:
-            flat = {**{k: _cell(v) for k, v in row.items() if k not in ("labels", "settings")},
-                    **{k: _cell(v) for k, v in row.get("settings", {}).items()}, **row.get("labels", {})}
+            flat = {**{k: csv_cell(v) for k, v in row.items() if k not in ("labels", "settings")},
+                    **{k: csv_cell(v) for k, v in row.get("settings", {}).items()}, **row.get("labels", {})}
             writer.writerow(flat)
     os.replace(tmp, path)
     return path

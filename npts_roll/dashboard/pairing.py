@@ -135,6 +135,12 @@ def write_token_file(path: Path, token: str) -> None:
     temporary file and a rename so a reader sees the old token or the new one."""
     path = Path(path)
     check_token_text(token)
+    _write_private(path, (token + "\n").encode("ascii"), what=f"the token file {path}")
+
+
+def _write_private(path: Path, data: bytes, *, what: str) -> None:
+    """``data`` into ``path`` through a temporary file and a rename, created 0600 (never wider,
+    not even for a moment, whatever the umask) in a folder made 0700 if missing."""
     path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with contextlib.suppress(FileNotFoundError):
@@ -143,14 +149,14 @@ def write_token_file(path: Path, token: str) -> None:
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
         try:
             os.fchmod(fd, 0o600)
-            os.write(fd, (token + "\n").encode("ascii"))
+            os.write(fd, data)
             os.fsync(fd)
         finally:
             os.close(fd)
         os.replace(tmp, path)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
-        raise PairingError(f"cannot write the token file {path}: {exc.strerror}") from None
+        raise PairingError(f"cannot write {what}: {exc.strerror}") from None
 
 
 def ensure_token_file(path: Path, *, rotate: bool = False) -> tuple[str, bool]:
@@ -237,20 +243,7 @@ class SessionStore:
 
     def _write(self, path: Path, data: bytes) -> None:
         self.dir.mkdir(mode=0o700, parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-        try:
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
-            try:
-                os.write(fd, data)
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-            os.replace(tmp, path)
-        except OSError as exc:
-            tmp.unlink(missing_ok=True)
-            raise PairingError(f"cannot write {path}: {exc.strerror}") from None
+        _write_private(path, data, what=str(path))
 
     def key(self, *, new: bool = False) -> bytes:
         """The signing key (32 random bytes), made when missing or ``new``."""

@@ -364,6 +364,9 @@ def test_a_session_that_ends_closes_its_live_connection(tmp_path: Path) -> None:
     lines: list[str] = []
     with Dashboard(namespace=NS, host="127.0.0.1", port=0, foxglove_port=0, link=link, log=lines.append) as d:
         p = Paired(d, token, ssl.create_default_context(cafile=material.ca_cert_path), lines)
+        # The session's 2 s start inside the pairing call: it ends no sooner than 2 s after the call
+        # began and, give or take the close, within 3.5 s of its return.
+        t_asked = time.monotonic()
         cookie = pair_device(p, "tablet")
         t_paired = time.monotonic()
         with connect(f"wss://127.0.0.1:{d.foxglove_port}/", ssl=p.client_ssl, subprotocols=["foxglove.websocket.v1"],
@@ -372,8 +375,8 @@ def test_a_session_that_ends_closes_its_live_connection(tmp_path: Path) -> None:
                 while time.monotonic() - t_paired < 10:
                     with contextlib.suppress(TimeoutError):
                         ws.recv(timeout=0.5)
-            ended_after = time.monotonic() - t_paired
-    assert 2.0 <= ended_after < 3.5, ended_after
+            t_ended = time.monotonic()
+    assert t_ended - t_asked >= 2.0 and t_ended - t_paired < 3.5, (t_ended - t_asked, t_ended - t_paired)
 
 
 # --- connections bounded before authentication -----------------------------------------------------

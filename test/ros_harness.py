@@ -7,13 +7,17 @@ A helper module, not a test file: test files import it, never each other.
 
 from __future__ import annotations
 
+import json
 import os
+import re
 import signal
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+import urllib.error
+import urllib.request
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -298,3 +302,44 @@ def samples(n: int, start_ns: int, *, seed: int = 3, nan_at: Sequence[int] = ())
         acc[i, 1] = np.nan
     stamps = start_ns + np.round(t * 1e9).astype(np.int64)
     return stamps, acc, gyro
+
+
+#: The line `npts-roll dashboard` prints once both its servers listen.
+DASHBOARD_READY = re.compile(r"page http://localhost:(\d+)/ ; Foxglove ws://localhost:(\d+)")
+
+
+@dataclass
+class DashboardPage:
+    """A `npts-roll dashboard` subprocess on loopback, seen from its page's HTTP side."""
+
+    proc: NodeProcess
+    port: int
+
+    @property
+    def origin(self) -> str:
+        return f"http://localhost:{self.port}"
+
+    def request(self, path: str, body: bytes = b"", headers: dict[str, str] | None = None) -> tuple[int, str]:
+        """POST ``body`` to ``path``: the status and the answer's text, refusals included."""
+        request = urllib.request.Request(f"{self.origin}{path}", data=body, method="POST", headers=headers or {})
+        try:
+            with urllib.request.urlopen(request, timeout=30) as response:
+                return response.status, response.read().decode()
+        except urllib.error.HTTPError as exc:
+            return exc.code, exc.read().decode()
+
+    def config(self) -> dict[str, Any]:
+        with urllib.request.urlopen(f"{self.origin}/config.json", timeout=30) as response:
+            return json.loads(response.read())
+
+
+def dashboard_pages(ns: str, *extra: str, page: type[DashboardPage] = DashboardPage) -> Iterator[DashboardPage]:
+    """One dashboard of namespace ``ns`` with options ``extra``, stopped with SIGTERM after use."""
+    proc = NodeProcess([sys.executable, "-m", "npts_roll.cli.main", "dashboard", "--namespace", ns, "--port", "0",
+                        "--foxglove-port", "0", *extra])
+    try:
+        proc.wait_for("npts-roll dashboard: page")
+        match = next(m for line in proc.lines if (m := DASHBOARD_READY.search(line)))
+        yield page(proc, int(match[1]))
+    finally:
+        proc.stop(signal.SIGTERM)

@@ -9,12 +9,9 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import signal
 import sys
 import time
-import urllib.error
-import urllib.request
 from collections.abc import Iterator
 from dataclasses import dataclass
 from itertools import count
@@ -23,11 +20,22 @@ from typing import Any
 
 import pytest
 from dashboard_messages import chromium_page
-from ros_harness import FS_HZ, LOSSLESS_ARGS, START_TIMEOUT_S, T0_NS, Client, Harness, NodeProcess, node_command, samples
+from ros_harness import (
+    FS_HZ,
+    LOSSLESS_ARGS,
+    START_TIMEOUT_S,
+    T0_NS,
+    Client,
+    DashboardPage,
+    Harness,
+    NodeProcess,
+    dashboard_pages,
+    node_command,
+    samples,
+)
 
 from npts_roll.io import topics
 
-READY = re.compile(r"page http://localhost:(\d+)/ ; Foxglove ws://localhost:(\d+)")
 # K soft enough that the node's own validator refuses a heavy patient: the static deflection
 # (M + m) g / (2 K) must stay below r / 2 (RollParams), so with Table 1's M = 227.5 kg and
 # r = 0.43 m, K = 5300 N/m takes m <= 5300 * 0.43 / 9.81 - 227.5 = 4.8 kg (by hand), and 9 kg,
@@ -74,46 +82,19 @@ def vehicle(harness: Harness, tmp_path_factory: pytest.TempPathFactory) -> Itera
         node.stop(signal.SIGINT)
 
 
-@dataclass
-class Page:
-    proc: NodeProcess
-    port: int
-
-    @property
-    def origin(self) -> str:
-        return f"http://localhost:{self.port}"
+class Page(DashboardPage):
+    """The weight form's side of the page: its POST, and the audit lines it logs."""
 
     def post(self, body: bytes, headers: dict[str, str]) -> tuple[int, str]:
-        request = urllib.request.Request(f"{self.origin}/trip/patient-weight", data=body, method="POST",
-                                         headers={"Content-Type": "application/json", **headers})
-        try:
-            with urllib.request.urlopen(request, timeout=30) as response:
-                return response.status, response.read().decode()
-        except urllib.error.HTTPError as exc:
-            return exc.code, exc.read().decode()
-
-    def config(self) -> dict[str, Any]:
-        with urllib.request.urlopen(f"{self.origin}/config.json", timeout=30) as response:
-            return json.loads(response.read())
+        return self.request("/trip/patient-weight", body, {"Content-Type": "application/json", **headers})
 
     def audit(self) -> list[str]:
         return [line for line in self.proc.lines if "patient weight asked by" in line]
 
 
-def _dashboard(ns: str, *extra: str) -> Iterator[Page]:
-    proc = NodeProcess([sys.executable, "-m", "npts_roll.cli.main", "dashboard", "--namespace", ns, "--port", "0",
-                        "--foxglove-port", "0", *extra])
-    try:
-        proc.wait_for("npts-roll dashboard: page")
-        match = next(m for line in proc.lines if (m := READY.search(line)))
-        yield Page(proc, int(match[1]))
-    finally:
-        proc.stop(signal.SIGTERM)
-
-
 @pytest.fixture(scope="module")
 def form(vehicle: Vehicle) -> Iterator[Page]:
-    yield from _dashboard(vehicle.ns, "--allow-patient-weight")
+    yield from dashboard_pages(vehicle.ns, "--allow-patient-weight", page=Page)  # type: ignore[misc]
 
 
 def test_refused_for_another_site_without_the_header_and_for_a_bad_weight(vehicle: Vehicle, form: Page) -> None:
@@ -190,7 +171,7 @@ def test_a_tablet_sets_the_weight_and_the_node_and_trip_current_show_it(vehicle:
 
 
 def test_without_the_option_there_is_no_form_and_no_way_in(vehicle: Vehicle) -> None:
-    for page in _dashboard(vehicle.ns):
+    for page in dashboard_pages(vehicle.ns, page=Page):  # type: ignore[assignment]
         w = page.config()["patient_weight"]
         assert w["form"] is False and w["command"] == f"npts-roll start-trip --same-trip --patient-kg KG --namespace {vehicle.ns}"
         status, _ = page.post(b'{"mass_kg": 1.5}', {**w["header"], "Origin": page.origin})

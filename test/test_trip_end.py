@@ -6,13 +6,10 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import signal
 import subprocess
 import sys
 import time
-import urllib.error
-import urllib.request
 from collections.abc import Iterator
 from dataclasses import dataclass
 from itertools import count
@@ -21,11 +18,22 @@ from typing import Any
 
 import pytest
 from dashboard_messages import chromium_page
-from ros_harness import FS_HZ, LOSSLESS_ARGS, REPO, T0_NS, Client, Harness, NodeProcess, node_command, samples
+from ros_harness import (
+    FS_HZ,
+    LOSSLESS_ARGS,
+    REPO,
+    T0_NS,
+    Client,
+    DashboardPage,
+    Harness,
+    NodeProcess,
+    dashboard_pages,
+    node_command,
+    samples,
+)
 
 from npts_roll.io.journal import Journal
 
-READY = re.compile(r"page http://localhost:(\d+)/ ; Foxglove ws://localhost:(\d+)")
 TRIP_ARGS = [*LOSSLESS_ARGS, f"imu_rate_hz:={FS_HZ}", "max_lag_s:=0.0", "trip.sync_period_s:=0.5"]
 SEGMENT = 512  # 2 s at 256 Hz
 _STARTS = count(1)
@@ -113,59 +121,25 @@ def test_end_trip_with_no_node_gives_up_and_says_why() -> None:
 # --- the dashboard's button -----------------------------------------------------------------------
 
 
-@dataclass
-class Page:
-    proc: NodeProcess
-    port: int
-
-    def post(self, path: str, headers: dict[str, str]) -> tuple[int, str]:
-        request = urllib.request.Request(f"http://localhost:{self.port}{path}", data=b"", method="POST",
-                                         headers=headers)
-        try:
-            with urllib.request.urlopen(request, timeout=30) as response:
-                return response.status, response.read().decode()
-        except urllib.error.HTTPError as exc:
-            return exc.code, exc.read().decode()
-
-    def config(self) -> dict[str, Any]:
-        with urllib.request.urlopen(f"http://localhost:{self.port}/config.json", timeout=30) as response:
-            return json.loads(response.read())
-
-
-def _dashboard(ns: str, *extra: str) -> Iterator[Page]:
-    proc = NodeProcess([sys.executable, "-m", "npts_roll.cli.main", "dashboard", "--namespace", ns, "--port", "0",
-                        "--foxglove-port", "0", *extra])
-    try:
-        proc.wait_for("npts-roll dashboard: page")
-        match = next(m for line in proc.lines if (m := READY.search(line)))
-        yield Page(proc, int(match[1]))
-    finally:
-        proc.stop(signal.SIGTERM)
-
-
 @pytest.fixture(scope="module")
-def button(vehicle: Vehicle) -> Iterator[Page]:
-    yield from _dashboard(vehicle.ns, "--allow-trip-end")
-
-
-def _origin(page: Page) -> str:
-    return f"http://localhost:{page.port}"
+def button(vehicle: Vehicle) -> Iterator[DashboardPage]:
+    yield from dashboard_pages(vehicle.ns, "--allow-trip-end")
 
 
 def test_the_button_ends_the_trip_only_for_the_dashboards_own_page_and_logs_who_asked(vehicle: Vehicle,
-                                                                                     button: Page) -> None:
+                                                                                     button: DashboardPage) -> None:
     end = button.config()["trip_end"]
     assert end["button"] is True and end["path"] == "/trip/end"
     header = end["header"]
     trip_id = vehicle.start_trip()
     # Another site's page (its Origin), a request without the action header (what a form can
     # send) and the action header with another action's name: refused, the trip goes on.
-    for headers in ({**header, "Origin": "http://evil.example"}, {"Origin": _origin(button)},
-                    {"X-Npts-Roll-Action": "pair", "Origin": _origin(button)}):
-        status, body = button.post("/trip/end", headers)
+    for headers in ({**header, "Origin": "http://evil.example"}, {"Origin": button.origin},
+                    {"X-Npts-Roll-Action": "pair", "Origin": button.origin}):
+        status, body = button.request("/trip/end", headers=headers)
         assert status == 403, (headers, status, body)
     assert vehicle.trip(trip_id).state == "open"
-    status, body = button.post("/trip/end", {**header, "Origin": _origin(button)})
+    status, body = button.request("/trip/end", headers={**header, "Origin": button.origin})
     answer = json.loads(body)
     assert status == 200 and answer["success"] is True and f"trip {trip_id} ended" in answer["message"]
     assert vehicle.ended(trip_id)
@@ -173,12 +147,12 @@ def test_the_button_ends_the_trip_only_for_the_dashboards_own_page_and_logs_who_
     audit = [line for line in button.proc.lines if "trip end asked by 127.0.0.1" in line]
     assert len(audit) == 1 and trip_id in audit[0] and "(loopback)" in audit[0]
     # A second tap at once is held back, whatever the node would say, and logged as such.
-    status, body = button.post("/trip/end", {**header, "Origin": _origin(button)})
+    status, body = button.request("/trip/end", headers={**header, "Origin": button.origin})
     assert status == 429 and "wait" in json.loads(body)["message"]
     button.proc.wait_for("held back, one was ended", 10.0)
 
 
-def test_no_other_site_gets_a_preflight_or_a_blind_post_through(button: Page) -> None:
+def test_no_other_site_gets_a_preflight_or_a_blind_post_through(button: DashboardPage) -> None:
     # The action header is what keeps another site's page out: its fetch with that header needs a
     # CORS preflight, which must never be granted; without the header, or as a cross-site request
     # with no Origin (Sec-Fetch-Site), it is refused.
@@ -192,15 +166,15 @@ def test_no_other_site_gets_a_preflight_or_a_blind_post_through(button: Page) ->
     response.read()
     assert response.status >= 400
     assert not any(k.lower().startswith("access-control-allow") for k, _ in response.getheaders())
-    status, _ = button.post("/trip/end", {"X-Npts-Roll-Action": "end-trip", "Sec-Fetch-Site": "cross-site"})
+    status, _ = button.request("/trip/end", headers={"X-Npts-Roll-Action": "end-trip", "Sec-Fetch-Site": "cross-site"})
     assert status == 403
 
 
 def test_without_allow_trip_end_there_is_no_button_and_no_way_in(vehicle: Vehicle) -> None:
-    for page in _dashboard(vehicle.ns):
+    for page in dashboard_pages(vehicle.ns):
         end = page.config()["trip_end"]
         assert end["button"] is False and end["command"] == f"npts-roll end-trip --namespace {vehicle.ns}"
-        status, _ = page.post("/trip/end", {**end["header"], "Origin": _origin(page)})
+        status, _ = page.request("/trip/end", headers={**end["header"], "Origin": page.origin})
         assert status == 404
 
 
@@ -210,7 +184,7 @@ def test_allow_trip_end_is_refused_with_insecure() -> None:
     assert refused.returncode == 2 and "--allow-trip-end with --insecure" in refused.stderr
 
 
-def test_a_tablet_taps_end_this_trip_and_reads_the_nodes_answer(vehicle: Vehicle, button: Page) -> None:
+def test_a_tablet_taps_end_this_trip_and_reads_the_nodes_answer(vehicle: Vehicle, button: DashboardPage) -> None:
     trip_id = vehicle.start_trip()
     if any("trip end asked by" in line for line in button.proc.lines):
         time.sleep(5.5)  # the dashboard's hold-off of one trip end per 5 s
@@ -224,7 +198,7 @@ def test_a_tablet_taps_end_this_trip_and_reads_the_nodes_answer(vehicle: Vehicle
             dialog.accept()
 
         page.on("dialog", accept)
-        page.goto(f"{_origin(button)}/")
+        page.goto(f"{button.origin}/")
         tap = page.locator("#t-end")
         tap.wait_for(state="visible", timeout=30_000)
         page.wait_for_function("() => !document.getElementById('t-end').disabled", timeout=30_000)
